@@ -216,10 +216,14 @@ def test_length_groups_cover_every_period_once_and_do_not_change_the_fitness():
     np.testing.assert_allclose(single(X)[1], evaluate(roll)["spacing_rmspe"].numpy(), rtol=1e-5)
 
 
-def test_stall_rule_is_matlabs_average_relative_change_over_the_window():
+def test_stall_rule_is_matlabs_weighted_relative_change():
+    # MATLAB: (1/W) sum_i 0.5^(W-i) |f_i - f_{i-1}| / (|f_{i-1}| + 1) <= tol, once Gen > W.
     flat = [0.5] * 10 + [0.2] * 5
     assert not stalled(flat[:5], window=5, tolerance=1e-6)  # needs more than `window` generations
-    assert not stalled(flat[:14], window=5, tolerance=1e-6)  # the drop from 0.5 is inside the window
-    assert stalled(flat + [0.2], window=5, tolerance=1e-6)
-    creeping = [0.2 * (1 - 1e-5) ** g for g in range(50)]  # still improving, by 1e-5 a generation
-    assert not stalled(creeping, window=20, tolerance=1e-6) and stalled(creeping, window=20, tolerance=1e-4)
+    assert not stalled(flat[:11], window=5, tolerance=1e-6)  # the drop from 0.5 was the last change
+    # four generations later the drop weighs 0.5^4: 0.3 / 1.5 / 16 / 5 = 2.5e-3
+    assert not stalled(flat, window=5, tolerance=1e-3) and stalled(flat, window=5, tolerance=3e-3)
+    assert stalled([0.5] * 10 + [0.2] * 40, window=5, tolerance=1e-6)  # flat for longer than the window
+    creeping = [0.2 * (1 - 1e-5) ** g for g in range(50)]  # improving by 2e-6 (absolute) a generation
+    change = sum(0.5 ** (20 - i) * 2e-6 / 1.2 for i in range(1, 21)) / 20  # about 1.7e-7
+    assert stalled(creeping, window=20, tolerance=2 * change) and not stalled(creeping, window=20, tolerance=change / 2)

@@ -6,7 +6,7 @@ import torch
 
 from carfollow.data.dataset import Period, PeriodBatch
 from carfollow.sim import evaluate, kinematic_step, simulate
-from carfollow.sim.metrics import pooled_rmspe
+from carfollow.sim.metrics import pooled_rmspe, squared_error_sum
 
 
 class ConstantAcc:
@@ -141,3 +141,17 @@ def test_rmspe_is_pooled_not_averaged():
     mask = torch.ones_like(sim, dtype=torch.bool)
     # pooled: sqrt((1 + 1 + 0 + 100) / (4 + 4 + 100 + 100))
     assert float(pooled_rmspe(sim, obs, mask)) == pytest.approx(np.sqrt(102 / 208))
+
+
+@pytest.mark.parametrize("block", [1, 3, 64])
+def test_squared_error_sum_is_the_pooled_rmspe_numerator(block):
+    periods = [period(10 + np.sin(np.arange(n) * 0.3), 9.0, 15.0, name=f"p{i}") for i, n in enumerate((7, 12, 5))]
+    batch = PeriodBatch.from_periods(periods, dtype=torch.float64)
+    roll = simulate(LinearPolicy(), batch, n_models=4)  # preallocated path: (time, period, model) storage
+    num = squared_error_sum(roll.spacing, batch.spacing, batch.mask, block=block)
+    den = (batch.spacing ** 2 * batch.mask).sum()
+    np.testing.assert_allclose(torch.sqrt(num / den).numpy(),
+                               pooled_rmspe(roll.spacing, roll.observed.spacing, roll.mask).numpy(), rtol=1e-12)
+    # any layout: a contiguous (M, P, T) copy gives the same sums
+    np.testing.assert_allclose(squared_error_sum(roll.spacing.contiguous(), batch.spacing, batch.mask).numpy(),
+                               num.numpy(), rtol=1e-12)

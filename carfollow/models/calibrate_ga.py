@@ -6,8 +6,8 @@ pymoo's (tournament selection, SBX crossover, polynomial mutation, elitist (mu +
 survival), driven through its ask-and-tell interface so that a generation's whole population
 (or those of several runs advancing in lockstep) is simulated batched, as the model dimension M
 of :func:`carfollow.sim.simulate`: one call per group of similar-length periods instead of one
-per parameter set, scored by :func:`carfollow.sim.metrics.pooled_rmspe` (Eq. 5 pooled over all
-calibration periods). Speed: ``experiments/bench_idm.py``; choices: ``docs/baselines.md``.
+per parameter set, scored by Eq. 5 pooled over all calibration periods (the squared-error sums
+of :func:`carfollow.sim.metrics.squared_error_sum`). Speed: ``experiments/bench_idm.py``; choices: ``docs/baselines.md``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pymoo.problems.static import StaticProblem
 from tqdm.auto import tqdm
 
 from ..data.dataset import Period, PeriodBatch
-from ..sim.metrics import pooled_rmspe
+from ..sim.metrics import squared_error_sum
 from ..sim.simulator import simulate
 from .checkpoint import save_checkpoint
 from .idm import PARAM_NAMES, IDMConfig, policy_from_config
@@ -72,9 +72,10 @@ class SpacingObjective:
     """Fitness of N parameter sets on fixed periods: pooled spacing RMSPE (Eq. 5) + collision penalty.
 
     The periods are simulated in groups of similar length (each group padded only to its own
-    longest period) and in chunks of parameter sets (:attr:`IDMConfig.step_elements`); the
-    simulated spacings of every group are gathered into one ``(N, samples)`` table so that the
-    RMSPE is the package's :func:`pooled_rmspe` over all calibration samples at once.
+    longest period) and in chunks of parameter sets (:attr:`IDMConfig.step_elements`); Eq. 5's
+    squared-error sum (:func:`carfollow.sim.metrics.squared_error_sum`) is accumulated over the
+    groups and divided by the summed squared observations of all calibration samples, so the
+    RMSPE is pooled over every calibration sample at once, as :func:`pooled_rmspe` defines it.
     """
 
     def __init__(self, periods: Sequence[Period], cfg: IDMConfig):
@@ -85,36 +86,31 @@ class SpacingObjective:
         self.dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
         groups = length_buckets([len(p) for p in periods], cfg.bucket_overhead) if cfg.bucket_overhead >= 0 \
             else [list(range(len(periods)))]
-        self.buckets = []  # (batch, offset into the table, T, P, models per call)
-        obs, mask, offset = [], [], 0
+        self.buckets = []  # (batch, T, P, models per call)
+        observed = 0.0
         for g in groups:
             batch = PeriodBatch.from_periods([periods[i] for i in g], dtype=self.dtype)
             P, T = batch.v_leader.shape
             chunk = max(1, min(int(cfg.step_elements) // P, int(cfg.max_elements) // (P * T)))
-            self.buckets.append((batch, offset, T, P, chunk))
-            obs.append(batch.spacing.t().reshape(-1))  # time-major, like the simulator's storage
-            mask.append(batch.mask.t().reshape(-1))
-            offset += T * P
-        self.obs = torch.cat(obs).unsqueeze(0)  # (1, samples): broadcast over parameter sets
-        self.mask = torch.cat(mask).unsqueeze(0)
-        self.width = offset
+            self.buckets.append((batch, T, P, chunk))
+            observed += float((batch.spacing.double() ** 2 * batch.mask).sum())
+        self.observed = observed  # Eq. 5's denominator
         self.evaluations = 0
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``X`` (N, 6) -> fitness (N,), spacing RMSPE (N,), collided periods (N,)."""
         N = len(X)
         params = torch.as_tensor(np.asarray(X), dtype=self.dtype)
-        table = torch.empty((N, self.width), dtype=self.dtype)
+        error = torch.zeros(N, dtype=torch.float64)
         collisions = torch.zeros(N, dtype=torch.long)
-        for batch, offset, T, P, chunk in self.buckets:
+        for batch, _, _, chunk in self.buckets:
             size = math.ceil(N / math.ceil(N / chunk))  # even chunks: 300 -> 150 + 150
             for i in range(0, N, size):
                 part = params[i:i + size]
                 roll = simulate(policy_from_config(part, self.cfg), batch, n_models=len(part))
-                # (M, P, T) views of time-major storage -> rows of (T, P) blocks, one copy.
-                table[i:i + size, offset:offset + T * P].view(len(part), T, P).copy_(roll.spacing.permute(0, 2, 1))
+                error[i:i + size] += squared_error_sum(roll.spacing, batch.spacing, batch.mask).double()
                 collisions[i:i + size] += (roll.collided & (batch.lengths > 0)).sum(dim=-1)
-        rmspe = pooled_rmspe(table, self.obs, self.mask, dims=(-1,)).double().numpy()
+        rmspe = torch.sqrt(error / max(self.observed, 1e-300)).numpy()
         coll = collisions.numpy()
         self.evaluations += N
         fitness = rmspe + self.cfg.collision_penalty * coll
@@ -190,20 +186,30 @@ class _Run:
 
 
 def stalled(history: Sequence[float], window: int, tolerance: float) -> bool:
-    """MATLAB ga's stall test (R2014a and later): the average relative change of the best fitness
-    over the last ``window`` generations is at most ``tolerance``."""
+    """MATLAB ga's stall test, as its ``isItTimeToStop`` computes it, on the best fitness after each
+    generation: once more than ``window`` generations ran, the run stops when
+
+        (1 / W) * sum_{i=1..W} 0.5^(W - i) * |f_i - f_{i-1}| / (|f_{i-1}| + 1)  <=  tolerance
+
+    over the last ``W + 1 = window + 1`` bests ``f_0 .. f_W``. The weights halve with each
+    generation of age, so the test is dominated by the last few generations' improvement; the
+    window sets the minimum run length and the averaging divisor. MATLAB's other stall rule (no
+    improvement at all for ``window`` generations) is implied: the sum is then 0.
+    """
     if len(history) <= window:
         return False
-    change = (history[-1 - window] - history[-1]) / window
-    return change <= tolerance * abs(history[-1])
+    recent = history[-(window + 1):]
+    change = sum(0.5 ** (window - i) * abs(recent[i] - recent[i - 1]) / (abs(recent[i - 1]) + 1.0)
+                 for i in range(1, window + 1))
+    return change / window <= tolerance
 
 
 def run_group(periods: Sequence[Period], cfg: IDMConfig, seeds: Sequence[int], on_generation=None) -> list[RunResult]:
     """Advance one GA per seed in lockstep, every generation's populations in one simulator call.
 
-    A run stops after ``cfg.max_generations``, or once its best fitness changed by at most
-    ``cfg.stall_tolerance`` (relative, on average) per generation over the last
-    ``cfg.stall_generations`` (:func:`stalled`); its result depends on its seed and the data only.
+    A run stops after ``cfg.max_generations``, or once MATLAB's stall test (:func:`stalled`, window
+    ``cfg.stall_generations``, tolerance ``cfg.stall_tolerance``) says its best fitness has stopped
+    changing; its result depends on its seed and the data only.
     ``on_generation(n_runs_advanced, stopped_early_by)`` is called after each generation.
     """
     if cfg.retain_memory:

@@ -36,9 +36,10 @@ class IDMConfig:
     max_generations: int = 300
     """Most generations per run, the initial random population counting as generation 1 (paper: 300)."""
     stall_generations: int = 100
-    """Stall window (paper: 100): a run stops once its best fitness changed by at most
-    ``stall_tolerance`` per generation, relative and on average, over this many generations
-    (MATLAB ga's MaxStallGenerations test)."""
+    """Stall window (paper: 100): after more than this many generations, a run stops once the
+    weighted average relative change of its best fitness over the window is at most
+    ``stall_tolerance`` (MATLAB ga's MaxStallGenerations test; formula in
+    ``carfollow.models.calibrate_ga.stalled``)."""
     stall_tolerance: float = 1e-6
     """MATLAB ga's FunctionTolerance default."""
     runs: int = 12
@@ -66,15 +67,16 @@ class IDMConfig:
     workers: int = 1
     """Processes the runs are spread over (1: in this process). Same results for any value; 2 on
     a 2-core machine halves the wall time when nothing else runs (docs/baselines.md)."""
-    step_elements: int = 24_000
+    step_elements: int = 48_000
     """Most models x periods per simulator call (the size of each per-step tensor); larger batches
     are split evenly into calls below it. A few 10^4 keeps a step's tensors in the L2 cache."""
     bucket_overhead: float = 8.0
     """Periods are simulated in groups of similar length (padding to the longest of each group, not
     of all); a step's fixed cost counted as this many periods decides the grouping; negative: one
     group."""
-    max_elements: int = 10_000_000
-    """Memory cap of one simulator call: models x periods x steps (its trajectories are stored)."""
+    max_elements: int = 16_000_000
+    """Memory cap of one simulator call: models x periods x steps (its trajectories are stored,
+    16 bytes each: 256 MB at the cap)."""
     retain_memory: bool = True
     """Ask glibc (mallopt) to keep freed memory for reuse instead of returning it to the OS: each
     generation allocates ~50 MB of trajectories and temporaries, and re-faulting those pages cost

@@ -21,6 +21,29 @@ def pooled_rmspe(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=
     return torch.sqrt(num / den.clamp_min(torch.finfo(sim.dtype).tiny))
 
 
+def squared_error_sum(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, block: int = 64) -> torch.Tensor:
+    """Eq. 5's numerator per model: ``sum over periods and time of mask * (sim - obs)^2``, ``(M,)``.
+
+    ``sim`` is ``(M, P, T)``; ``obs`` and ``mask`` are ``(P, T)``, shared by every model. The
+    same sum as in :func:`pooled_rmspe`, computed for large M (a GA population): time steps are
+    taken in blocks in the preallocated simulator's storage order (time, period, model), so each
+    block's differences are squared and summed (one matrix-vector product with the mask) while
+    they are still in cache, instead of four passes over the whole ``(M, P, T)`` array.
+    """
+    M, P, T = sim.shape
+    if obs.shape != (P, T) or mask.shape != (P, T):
+        raise ValueError(f"obs and mask must be (P, T) = {(P, T)}, got {tuple(obs.shape)} and {tuple(mask.shape)}")
+    time_major = sim.permute(2, 1, 0)  # (T, P, M): contiguous for the preallocated simulator's output
+    o = obs.t().to(sim.dtype).unsqueeze(-1)
+    w = mask.t().to(sim.dtype)
+    out = sim.new_zeros(M)
+    for t in range(0, T, block):
+        d = torch.sub(time_major[t:t + block], o[t:t + block])
+        d.square_()
+        out.addmv_(d.reshape(-1, M).t(), w[t:t + block].reshape(-1))
+    return out
+
+
 def masked_mse(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=(-2, -1)) -> torch.Tensor:
     m = mask.to(sim.dtype)
     return ((sim - obs) ** 2 * m).sum(dim=dims) / m.sum(dim=dims).clamp_min(1.0)

@@ -150,30 +150,37 @@ def _simulate_autograd(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
 def _simulate_preallocated(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
     """The same rollout without autograd, 2-3x faster (a GA evaluates ~10^3 populations).
 
-    States live in one time-major buffer ``(H - 1 + T, 3, M, P)`` whose first ``H`` rows hold the
+    States live in one time-major buffer ``(H - 1 + T, 3, P, M)`` whose first ``H`` rows hold the
     initial state (the repeated first window). Each step writes one contiguous row, and the
     policy's window is a zero-copy view of the last ``H`` rows, so there is no per-step
     stacking and no final strided copy. The returned trajectories are ``(M, P, T)`` views of
     that buffer: same values and shapes as the autograd path, but not contiguous (use
     ``reshape``, not ``view``).
+
+    Models are the innermost dimension of the buffer: per-model parameters are ``(M, 1)``
+    columns, and with P innermost every elementwise op broadcast such a column over rows of only
+    P (say 14) elements, which vectorises badly; with M innermost its rows are M long. That
+    made a GA generation (M = 900, P = 14-32) 2x faster. The values are the same either way.
     """
     M, P, T = obs.v_leader.shape
     H = policy.history
     speed = obs.v_follower[..., 0]
     spacing = obs.spacing[..., 0]
     rel = obs.v_leader[..., 0] - speed
-    states = speed.new_empty((H - 1 + T, 3, M, P))
+    # Storage (..., P, M), seen through (..., M, P) views: see the docstring.
+    states = speed.new_empty((H - 1 + T, 3, P, M)).transpose(-1, -2)
     states[:H] = torch.stack([speed, rel, spacing])
-    accs = speed.new_empty((T, M, P))
+    accs = speed.new_empty((T, P, M)).transpose(-1, -2)
     accs[T - 1] = 0.0
     # Leader speeds time-major; periods shared by all models stay (T, P) and broadcast.
     shared = obs.v_leader.stride(0) == 0
-    leader = (obs.v_leader[0].t() if shared else obs.v_leader.permute(2, 0, 1)).contiguous()
+    leader = obs.v_leader[0].t().contiguous() if shared else obs.v_leader.permute(2, 1, 0).contiguous().transpose(1, 2)
     # Collisions: a running minimum of the spacing over real samples (two small ops a step);
     # the first collision step is looked up afterwards, only for the periods that collided.
-    mask = (obs.mask[0].t().unsqueeze(1) if shared else obs.mask.permute(2, 0, 1)).contiguous()
+    mask = obs.mask[0].t().unsqueeze(1).contiguous() if shared else obs.mask.permute(2, 1, 0).contiguous().transpose(1, 2)
     padded = not bool(mask.all())
-    lowest = torch.where(mask[0], spacing, torch.inf) if padded else spacing.clone()
+    lowest = speed.new_empty((P, M)).t()
+    lowest.copy_(torch.where(mask[0], spacing, torch.inf) if padded else spacing)
     memory = policy.initial_memory((M, P), speed)
     for t in range(T - 1):
         window = states[t:t + H].permute(2, 3, 0, 1)
