@@ -147,7 +147,9 @@ def test_rmspe_is_pooled_not_averaged():
 def test_squared_error_sum_is_the_pooled_rmspe_numerator(block):
     periods = [period(10 + np.sin(np.arange(n) * 0.3), 9.0, 15.0, name=f"p{i}") for i, n in enumerate((7, 12, 5))]
     batch = PeriodBatch.from_periods(periods, dtype=torch.float64)
-    roll = simulate(LinearPolicy(), batch, n_models=4)  # preallocated path: (time, period, model) storage
+    policy = LinearPolicy()
+    policy.models_innermost = True  # (time, period, model) storage, the fast order for the sums
+    roll = simulate(policy, batch, n_models=4)
     num = squared_error_sum(roll.spacing, batch.spacing, batch.mask, block=block)
     den = (batch.spacing ** 2 * batch.mask).sum()
     np.testing.assert_allclose(torch.sqrt(num / den).numpy(),
@@ -155,3 +157,19 @@ def test_squared_error_sum_is_the_pooled_rmspe_numerator(block):
     # any layout: a contiguous (M, P, T) copy gives the same sums
     np.testing.assert_allclose(squared_error_sum(roll.spacing.contiguous(), batch.spacing, batch.mask).numpy(),
                                num.numpy(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("history", [1, 3])
+@pytest.mark.parametrize("per_model", [False, True])
+def test_storage_order_does_not_change_results(history, per_model):
+    periods = [period(10 + np.sin(np.arange(n) * 0.3), 9.0, 15.0 - i, name=f"p{i}") for i, n in enumerate((9, 4, 6))]
+    batch = PeriodBatch.from_periods(periods, dtype=torch.float32)
+    if per_model:  # (M, P, T) data, one row of periods per model
+        batch = PeriodBatch(*(torch.stack([getattr(batch, f)] * 2) for f in PeriodBatch._fields()))
+    rolls = []
+    for inner in (False, True):
+        policy = LinearPolicy(history)
+        policy.models_innermost = inner
+        rolls.append(simulate(policy, batch, n_models=2))
+    for f in ("speed", "rel_speed", "spacing", "acceleration", "collided", "collision_step"):
+        assert torch.equal(getattr(rolls[0], f), getattr(rolls[1], f)), f

@@ -26,14 +26,15 @@ def squared_error_sum(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, 
 
     ``sim`` is ``(M, P, T)``; ``obs`` and ``mask`` are ``(P, T)``, shared by every model. The
     same sum as in :func:`pooled_rmspe`, computed for large M (a GA population): time steps are
-    taken in blocks in the preallocated simulator's storage order (time, period, model), so each
-    block's differences are squared and summed (one matrix-vector product with the mask) while
-    they are still in cache, instead of four passes over the whole ``(M, P, T)`` array.
+    taken in blocks in (time, period, model) order (the preallocated simulator's storage for a
+    ``models_innermost`` policy such as the IDM's; any layout works), so each block's differences
+    are squared and summed (one matrix-vector product with the mask) while they are still in
+    cache, instead of four passes over the whole ``(M, P, T)`` array.
     """
     M, P, T = sim.shape
     if obs.shape != (P, T) or mask.shape != (P, T):
         raise ValueError(f"obs and mask must be (P, T) = {(P, T)}, got {tuple(obs.shape)} and {tuple(mask.shape)}")
-    time_major = sim.permute(2, 1, 0)  # (T, P, M): contiguous for the preallocated simulator's output
+    time_major = sim.permute(2, 1, 0)  # (T, P, M): contiguous for a models_innermost rollout
     o = obs.t().to(sim.dtype).unsqueeze(-1)
     w = mask.t().to(sim.dtype)
     out = sim.new_zeros(M)

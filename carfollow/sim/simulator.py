@@ -37,6 +37,10 @@ class Policy(Protocol):
     ``(M, P, history, 3)``, oldest first, features ``(speed, rel_speed, spacing)`` in SI units,
     and its ``memory`` (``None`` for memoryless policies), and returns the accelerations
     ``(M, P)`` in m/s^2 and the new memory.
+
+    Optional: ``models_innermost = True`` asks the simulator to store states with the models as
+    the innermost dimension (faster for elementwise policies with per-model parameters; the
+    values are the same, see ``_simulate_preallocated``).
     """
 
     history: int
@@ -150,36 +154,48 @@ def _simulate_autograd(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
 def _simulate_preallocated(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
     """The same rollout without autograd, 2-3x faster (a GA evaluates ~10^3 populations).
 
-    States live in one time-major buffer ``(H - 1 + T, 3, P, M)`` whose first ``H`` rows hold the
+    States live in one time-major buffer ``(H - 1 + T, 3, M, P)`` whose first ``H`` rows hold the
     initial state (the repeated first window). Each step writes one contiguous row, and the
     policy's window is a zero-copy view of the last ``H`` rows, so there is no per-step
     stacking and no final strided copy. The returned trajectories are ``(M, P, T)`` views of
     that buffer: same values and shapes as the autograd path, but not contiguous (use
     ``reshape``, not ``view``).
 
-    Models are the innermost dimension of the buffer: per-model parameters are ``(M, 1)``
-    columns, and with P innermost every elementwise op broadcast such a column over rows of only
-    P (say 14) elements, which vectorises badly; with M innermost its rows are M long. That
-    made a GA generation (M = 900, P = 14-32) 2x faster. The values are the same either way.
+    A policy whose ``models_innermost`` attribute is true (the IDM) gets a buffer with the models
+    as its innermost dimension, ``(H - 1 + T, 3, P, M)`` seen through ``(..., M, P)`` views: its
+    per-model parameters are ``(M, 1)`` columns, and with P innermost every elementwise op
+    broadcast such a column over rows of only P (say 14) elements, which vectorises badly; with M
+    innermost a GA generation (M = 900, P = 14-32) ran 1.3x faster. Networks, which gather each
+    window into ``(M, P, features)`` rows, are ~20% faster with P innermost, the default. The
+    values are the same either way (elementwise ops, same order).
     """
     M, P, T = obs.v_leader.shape
     H = policy.history
     speed = obs.v_follower[..., 0]
     spacing = obs.spacing[..., 0]
     rel = obs.v_leader[..., 0] - speed
-    # Storage (..., P, M), seen through (..., M, P) views: see the docstring.
-    states = speed.new_empty((H - 1 + T, 3, P, M)).transpose(-1, -2)
+    models_inner = bool(getattr(policy, "models_innermost", False))
+
+    def buffer(*lead: int) -> torch.Tensor:  # (*lead, M, P) in the chosen memory order
+        if models_inner:
+            return speed.new_empty((*lead, P, M)).transpose(-1, -2)
+        return speed.new_empty((*lead, M, P))
+
+    def time_major(x: torch.Tensor) -> torch.Tensor:  # per-model (M, P, T) data -> (T, M, P), same order
+        return x.permute(2, 1, 0).contiguous().transpose(1, 2) if models_inner else x.permute(2, 0, 1).contiguous()
+
+    states = buffer(H - 1 + T, 3)
     states[:H] = torch.stack([speed, rel, spacing])
-    accs = speed.new_empty((T, P, M)).transpose(-1, -2)
+    accs = buffer(T)
     accs[T - 1] = 0.0
     # Leader speeds time-major; periods shared by all models stay (T, P) and broadcast.
     shared = obs.v_leader.stride(0) == 0
-    leader = obs.v_leader[0].t().contiguous() if shared else obs.v_leader.permute(2, 1, 0).contiguous().transpose(1, 2)
+    leader = obs.v_leader[0].t().contiguous() if shared else time_major(obs.v_leader)
     # Collisions: a running minimum of the spacing over real samples (two small ops a step);
     # the first collision step is looked up afterwards, only for the periods that collided.
-    mask = obs.mask[0].t().unsqueeze(1).contiguous() if shared else obs.mask.permute(2, 1, 0).contiguous().transpose(1, 2)
+    mask = obs.mask[0].t().unsqueeze(1).contiguous() if shared else time_major(obs.mask)
     padded = not bool(mask.all())
-    lowest = speed.new_empty((P, M)).t()
+    lowest = buffer()
     lowest.copy_(torch.where(mask[0], spacing, torch.inf) if padded else spacing)
     memory = policy.initial_memory((M, P), speed)
     for t in range(T - 1):
