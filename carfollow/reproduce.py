@@ -4,7 +4,9 @@
     python -m carfollow.reproduce experiment=quick     # every stage, small (make reproduce-quick)
     python -m carfollow.reproduce data=ngsim_i80       # the same pipeline on NGSIM I-80
 
-Stages (each skipped when its output exists, so an interrupted run picks up where it stopped):
+Stages (each skipped when its output exists, so an interrupted run picks up where it stopped;
+what is derived from checkpoints, the inter-driver matrices and the adaptivity retrainings,
+records a hash of them and is redone when a model was re-fitted since):
 
 1. data: generate the synthetic drivers if missing; Table 1, k-means styles, Figure 3;
 2. calibrate: Hydra multirun sweeps of ``carfollow.train`` over models x drivers (DDPG agents of
@@ -33,6 +35,7 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
+from .models.checkpoint import fingerprint
 from .train import CONF_DIR, set_threads
 
 log = logging.getLogger("carfollow.reproduce")
@@ -103,14 +106,17 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     results = {}
     for model, entry in fitted.items():
         path = cache / f"inter-{model}.npz"
+        key = fingerprint(entry["checkpoints"][d] for d in drivers)
+        inter = None
         if path.exists():
             inter = dict(np.load(path))
-        elif len(drivers) > 1:
+            if str(inter.pop("checkpoints", "")) != key:
+                log.info("inter-driver matrices of %s are from other checkpoints (re-fitted since): recomputing", model)
+                inter = None
+        if inter is None and len(drivers) > 1:
             log.info("inter-driver validation of %s over %d x %d drivers", model, len(drivers), len(drivers))
             inter = validation.inter_driver(ds, entry["checkpoints"], drivers)
-            np.savez(path, **inter)
-        else:
-            inter = None
+            np.savez(path, checkpoints=np.array(key), **inter)
         per_driver = entry["drivers"]
         res = {
             "kind": entry["kind"],

@@ -5,8 +5,10 @@ import subprocess
 import sys
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
+from carfollow.models import load_checkpoint
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR
 
@@ -48,6 +50,23 @@ def test_miniature_pipeline_every_stage(tmp_path):
     again = reproduce(cfg, tmp_path)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     assert again["models"]["idm"]["intra"] == results["models"]["idm"]["intra"]
+
+    # A model re-fitted since (same checkpoint path, new weights) is scored again, not reused.
+    d0 = sorted(drivers)[0]
+    idm_path = saved["models"]["idm"]["checkpoints"][d0]
+    payload = load_checkpoint(idm_path)
+    payload["state"]["params"] = payload["state"]["params"] * 1.2
+    torch.save(payload, idm_path)
+    source = saved["adaptivity"]["runs"][0]["source"]
+    vrt_path = saved["models"]["ddpg_vrt"]["checkpoints"][source]
+    payload = load_checkpoint(vrt_path)
+    payload["state"]["actor"]["out.bias"] = payload["state"]["actor"]["out.bias"] + 0.5
+    torch.save(payload, vrt_path)
+    refit = reproduce(cfg, tmp_path)
+    row = list(drivers).index(d0)
+    assert refit["models"]["idm"]["inter"]["spacing_rmspe"][row] != results["models"]["idm"]["inter"]["spacing_rmspe"][row]
+    assert refit["models"]["rnn"]["inter"] == results["models"]["rnn"]["inter"]  # untouched: reused
+    assert refit["adaptivity"]["runs"][0]["spacing_rmspe"][0] != results["adaptivity"]["runs"][0]["spacing_rmspe"][0]
 
 
 def test_submitit_local_launcher(tmp_path):

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.dataset import Dataset
-from ..models.checkpoint import load_checkpoint
+from ..models.checkpoint import fingerprint, load_checkpoint
 from ..models.ddpg.config import DDPGConfig
 from ..models.ddpg.networks import mlp_views
 from ..models.ddpg.trainer import BatchTrainer
@@ -71,20 +71,30 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     """``fitted``: the DDPG model's entry of the calibration stage (checkpoints per driver)."""
     out = Path(out)
     result_path = out / "adaptivity.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
     checkpoints = fitted["checkpoints"]
     runs = pick_runs(ds.drivers, cfg.n_drivers, seed)
+    # Reuse only what was trained from these source models: a re-fit source means a new start.
+    sources = fingerprint(checkpoints[s] for s in sorted({s for s, _ in runs}))
+    if result_path.exists():
+        saved = json.loads(result_path.read_text())
+        if saved.get("sources") == sources:
+            return saved
+        log.info("adaptivity: %s is from other source models (re-fitted since); retraining", result_path)
+    state_path, sources_path = out / "train_state.pt", out / "train_state.sources"
+    if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
+        log.info("adaptivity: %s was trained from other source models; starting afresh", state_path)
+        state_path.unlink()
     ids = [f"{s}>{t}" for s, t in runs]
     periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
     data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)
     first = load_checkpoint(checkpoints[runs[0][0]])
     model_cfg = replace(DDPGConfig(**first["ddpg_config"]), episodes=cfg.episodes,
                         max_agents_per_batch=max(len(runs), 1), name=f"{first['ddpg_config']['name']}_adapt")
-    state_path = out / "train_state.pt"
     trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=True)
     if not state_path.exists():
         _load_source_weights(trainer, runs, checkpoints)
+        out.mkdir(parents=True, exist_ok=True)
+        sources_path.write_text(sources)
     log.info("adaptivity: %d retrainings of %s for %d episodes", len(runs), model_cfg.name, cfg.episodes)
     trainer.run(resume=True)
     records = []
@@ -96,7 +106,7 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
             for metric in ("spacing_rmspe", "speed_rmspe"):
                 rec[key + metric] = [init[split][metric]] + [h[split][metric] for h in hist]
         records.append(rec)
-    result = {"model": model_cfg.name, "episodes": cfg.episodes, "runs": records,
+    result = {"model": model_cfg.name, "episodes": cfg.episodes, "runs": records, "sources": sources,
               "note": "curves are on the target driver's retraining (calibration) periods; episode 0 is the "
                       "source model before retraining"}
     out.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,9 @@ leaves a truncated checkpoint behind.
 
 from __future__ import annotations
 
+import hashlib
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -44,3 +46,13 @@ def load_policy(path: str | Path):
 
     payload = load_checkpoint(path)
     return get_kind(payload["kind"]).load(payload)
+
+
+def fingerprint(paths: Iterable[str | Path]) -> str:
+    """A hash of the files' contents, in the given order: results derived from checkpoints store it,
+    so that a model re-fitted since (same path, new weights) is scored again instead of reused."""
+    h = hashlib.sha1()
+    for path in paths:
+        h.update(Path(path).read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
