@@ -79,8 +79,8 @@ class IDMConfig:
     16 bytes each: 256 MB at the cap)."""
     retain_memory: bool = True
     """Ask glibc (mallopt) to keep freed memory for reuse instead of returning it to the OS: each
-    generation allocates ~50 MB of trajectories and temporaries, and re-faulting those pages cost
-    ~15% of the calibration time. Process-wide and permanent; ignored where glibc is absent."""
+    evaluation allocates up to ~250 MB of trajectories and temporaries, and re-faulting those pages
+    cost ~15% of the calibration time. Process-wide and permanent; ignored where glibc is absent."""
     dtype: str = "float32"
     """Simulation precision during calibration (float32 or float64)."""
 
