@@ -106,14 +106,15 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     results = {}
     for model, entry in fitted.items():
         path = cache / f"inter-{model}.npz"
-        key = fingerprint(entry["checkpoints"][d] for d in drivers)
+        key = fingerprint(entry["checkpoints"][d] for d in drivers) if len(drivers) > 1 else ""
         inter = None
-        if path.exists():
+        if path.exists() and key:
             inter = dict(np.load(path))
             if str(inter.pop("checkpoints", "")) != key:
-                log.info("inter-driver matrices of %s are from other checkpoints (re-fitted since): recomputing", model)
+                log.info("%s does not record these checkpoints (re-fitted since, or written by an older "
+                         "version): recomputing", path)
                 inter = None
-        if inter is None and len(drivers) > 1:
+        if inter is None and key:
             log.info("inter-driver validation of %s over %d x %d drivers", model, len(drivers), len(drivers))
             inter = validation.inter_driver(ds, entry["checkpoints"], drivers)
             np.savez(path, checkpoints=np.array(key), **inter)

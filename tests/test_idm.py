@@ -160,9 +160,11 @@ def test_fit_saves_checkpoints_that_load_as_policies(tmp_path):
     assert load_checkpoint(paths["b"])["config_yaml"] == "model: idm"
 
 
-def test_preallocated_rollout_equals_autograd_rollout():
+@pytest.mark.parametrize("models_innermost", [False, True])
+def test_preallocated_rollout_equals_autograd_rollout(models_innermost):
     """The simulator's fast no-grad path (used by the GA) against its autograd path, bit for bit,
-    with padding, per-model periods, reaction-time windows, collisions and a NaN."""
+    with padding, per-model periods, reaction-time windows, collisions and a NaN, in both storage
+    orders of the fast path."""
     rng = np.random.default_rng(1)
     periods = []
     for i in range(6):
@@ -173,6 +175,7 @@ def test_preallocated_rollout_equals_autograd_rollout():
     class Wild:
         def __init__(self, history, M):
             self.history, self.k = history, torch.linspace(-3, 3, M).view(-1, 1)
+            self.models_innermost = models_innermost
 
         def initial_memory(self, batch_shape, like):
             return torch.zeros(batch_shape, dtype=like.dtype)

@@ -159,6 +159,18 @@ def test_squared_error_sum_is_the_pooled_rmspe_numerator(block):
                                num.numpy(), rtol=1e-12)
 
 
+def test_squared_error_sum_does_not_depend_on_the_batching():
+    # a GA population is simulated in chunks: a model's sum must be bitwise the same at any position
+    g = torch.Generator().manual_seed(0)
+    sim = torch.rand(37, 5, 90, generator=g) * 20  # odd M, P
+    obs = torch.rand(5, 90, generator=g) * 20
+    mask = torch.rand(5, 90, generator=g) > 0.2
+    full = squared_error_sum(sim, obs, mask)
+    for lo, hi in ((0, 1), (3, 20), (17, 37), (5, 6)):
+        part = squared_error_sum(sim[lo:hi].permute(2, 1, 0).contiguous().permute(2, 1, 0), obs, mask)
+        assert torch.equal(part, full[lo:hi]), (lo, hi)
+
+
 @pytest.mark.parametrize("history", [1, 3])
 @pytest.mark.parametrize("per_model", [False, True])
 def test_storage_order_does_not_change_results(history, per_model):

@@ -41,14 +41,19 @@ def pick_runs(drivers: list[str], n_sources: int, seed: int) -> list[tuple[str, 
     return runs
 
 
-def _source_train_state(policy_path: Path, driver: str) -> tuple[dict, int]:
-    """The saved trainer state that trained ``driver``, and the driver's row in it."""
+def _source_train_state_path(policy_path: Path, driver: str) -> Path:
+    """The saved trainer state that trained ``driver`` (beside its policy checkpoint's folder)."""
     folder = Path(policy_path).parent.parent / "train_state"
     for path in sorted(folder.glob("*.pt")):
-        state = load_checkpoint(path)["state"]
-        if driver in state["drivers"]:
-            return state, list(state["drivers"]).index(driver)
+        if driver in load_checkpoint(path)["state"]["drivers"]:
+            return path
     raise FileNotFoundError(f"{folder}: no trainer state holds driver {driver!r}")
+
+
+def _source_train_state(policy_path: Path, driver: str) -> tuple[dict, int]:
+    """The saved trainer state that trained ``driver``, and the driver's row in it."""
+    state = load_checkpoint(_source_train_state_path(policy_path, driver))["state"]
+    return state, list(state["drivers"]).index(driver)
 
 
 def _load_source_weights(trainer: BatchTrainer, runs: list[tuple[str, str]], checkpoints: dict[str, str]) -> None:
@@ -73,17 +78,23 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     result_path = out / "adaptivity.json"
     checkpoints = fitted["checkpoints"]
     runs = pick_runs(ds.drivers, cfg.n_drivers, seed)
-    # Reuse only what was trained from these source models: a re-fit source means a new start.
-    sources = fingerprint(checkpoints[s] for s in sorted({s for s, _ in runs}))
+    # Reuse only what was trained from these source models (the selected actors and the critics
+    # in their trainers' states): a re-fit source means a new start.
+    source_files = {Path(checkpoints[s]) for s, _ in runs} | {_source_train_state_path(Path(checkpoints[s]), s)
+                                                             for s, _ in runs}
+    sources = fingerprint(sorted(source_files))
     if result_path.exists():
         saved = json.loads(result_path.read_text())
         if saved.get("sources") == sources:
             return saved
-        log.info("adaptivity: %s is from other source models (re-fitted since); retraining", result_path)
+        log.info("adaptivity: %s does not record these source models (re-fitted since, or written by an "
+                 "older version); retraining", result_path)
     state_path, sources_path = out / "train_state.pt", out / "train_state.sources"
     if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
-        log.info("adaptivity: %s was trained from other source models; starting afresh", state_path)
-        state_path.unlink()
+        stale = state_path.with_suffix(".pt.stale")
+        log.info("adaptivity: %s was not trained from these source models; kept as %s, starting afresh",
+                 state_path, stale.name)
+        state_path.replace(stale)
     ids = [f"{s}>{t}" for s, t in runs]
     periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
     data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)

@@ -194,7 +194,10 @@ def stalled(history: Sequence[float], window: int, tolerance: float) -> bool:
     over the last ``W + 1 = window + 1`` bests ``f_0 .. f_W``. The weights halve with each
     generation of age, so the test is dominated by the last few generations' improvement; the
     window sets the minimum run length and the averaging divisor. MATLAB's other stall rule (no
-    improvement at all for ``window`` generations) is implied: the sum is then 0.
+    improvement at all for more than ``window`` generations) is implied: the sum is then 0.
+    ``history`` starts with the initial population (generation 1 here, as for
+    ``max_generations``; MATLAB counts it as generation 0), so the earliest stop comes one
+    generation of offspring before MATLAB's.
     """
     if len(history) <= window:
         return False

@@ -21,27 +21,33 @@ def pooled_rmspe(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=
     return torch.sqrt(num / den.clamp_min(torch.finfo(sim.dtype).tiny))
 
 
-def squared_error_sum(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, block: int = 64) -> torch.Tensor:
+def squared_error_sum(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, block: int = 8) -> torch.Tensor:
     """Eq. 5's numerator per model: ``sum over periods and time of mask * (sim - obs)^2``, ``(M,)``.
 
     ``sim`` is ``(M, P, T)``; ``obs`` and ``mask`` are ``(P, T)``, shared by every model. The
     same sum as in :func:`pooled_rmspe`, computed for large M (a GA population): time steps are
-    taken in blocks in (time, period, model) order (the preallocated simulator's storage for a
-    ``models_innermost`` policy such as the IDM's; any layout works), so each block's differences
-    are squared and summed (one matrix-vector product with the mask) while they are still in
-    cache, instead of four passes over the whole ``(M, P, T)`` array.
+    taken ``block`` at a time, in (time, period, model) order (the
+    preallocated simulator's storage for a ``models_innermost`` policy such as the IDM's; any
+    layout works), so each block's differences are squared, masked and summed while they are
+    still in cache, instead of four passes over the whole ``(M, P, T)`` array. Each model's sum
+    is accumulated in the same order whatever M and its position among the models (tested), so a
+    parameter set's fitness does not depend on how a population is batched.
     """
     M, P, T = sim.shape
     if obs.shape != (P, T) or mask.shape != (P, T):
         raise ValueError(f"obs and mask must be (P, T) = {(P, T)}, got {tuple(obs.shape)} and {tuple(mask.shape)}")
-    time_major = sim.permute(2, 1, 0)  # (T, P, M): contiguous for a models_innermost rollout
+    if block < 1:
+        raise ValueError(f"block must be at least 1, got {block}")
+    time_major = sim.permute(2, 1, 0)  # (T, P, M); each time slice contiguous for a models_innermost rollout
     o = obs.t().to(sim.dtype).unsqueeze(-1)
-    w = mask.t().to(sim.dtype)
+    w = mask.t().to(sim.dtype).unsqueeze(-1)
     out = sim.new_zeros(M)
     for t in range(0, T, block):
         d = torch.sub(time_major[t:t + block], o[t:t + block])
-        d.square_()
-        out.addmv_(d.reshape(-1, M).t(), w[t:t + block].reshape(-1))
+        d.square_().mul_(w[t:t + block])
+        # one contiguous row per model, summed along the row: the same summation order for a
+        # model whatever M and its position (a reduction across rows depends on M's size)
+        out.add_(d.reshape(-1, M).t().contiguous().sum(dim=1))
     return out
 
 
