@@ -106,6 +106,22 @@ def test_same_seed_same_run_other_seed_other_run(data, tmp_path):
     assert not torch.equal(runs[0].learner.params, runs[2].learner.params)
 
 
+def test_subnormals_are_flushed_only_while_training(data, tmp_path):
+    subnormal = torch.tensor([1e-39])
+    seen = []
+    t = trainer(data, ["a"], tmp_path, episodes=1)
+    real_update = t.learner.update
+
+    def update(*args):  # runs inside the training loop
+        seen.append(float(subnormal * 1.0))
+        return real_update(*args)
+
+    t.learner.update = update
+    t.run(resume=False)
+    assert seen and all(v == 0.0 for v in seen)  # flushed during training
+    assert float(subnormal * 1.0) > 0.0  # and the caller's arithmetic is IEEE again afterwards
+
+
 # --- pieces --------------------------------------------------------------------------------------
 def test_ou_noise_statistics_and_reset():
     theta, sigma, n = 0.15, 0.2, 40000

@@ -100,6 +100,12 @@ class DDPGConfig:
     # --- execution ------------------------------------------------------------------------------
     max_agents_per_batch: int = 20
     """Drivers trained together in lockstep as one batched trainer (speed only; results do not change)."""
+    flush_denormals: bool = True
+    """Treat subnormal floats (below 1.2e-38) as zero while training (``torch.set_flush_denormal``):
+    once an actor saturates, its Adam moments decay into the subnormal range, where x86 arithmetic
+    is 10-100x slower (after 18 DDPGvRT episodes a quarter of the actor's first moments were
+    subnormal, and an Adam step on them took 3x as long). The flushed values are some 30 orders of
+    magnitude below the weights; runs stay deterministic per seed. False: IEEE subnormals."""
     noise_block: int = 512
     """Random numbers drawn per agent at a time (exploration and minibatch indices); part of the
     random stream's definition, so changing it changes results."""

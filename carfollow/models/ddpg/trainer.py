@@ -192,6 +192,15 @@ class BatchTrainer:
 
     def run_episode(self) -> dict[str, torch.Tensor]:
         """Every agent through its training periods once; returns per-agent episode statistics."""
+        if not self.cfg.flush_denormals:
+            return self._run_episode()
+        torch.set_flush_denormal(True)  # this thread only (MXCSR), restored below
+        try:
+            return self._run_episode()
+        finally:
+            torch.set_flush_denormal(False)
+
+    def _run_episode(self) -> dict[str, torch.Tensor]:
         cfg, env, K = self.cfg, self.env, self.K
         env.start_episode(self._orders())
         self.noise.reset()
