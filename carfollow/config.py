@@ -94,6 +94,10 @@ class AdaptivityConfig:
     """Drivers picked (seeded) whose models are retrained on two others and on themselves."""
     episodes: int = 30
     """Retraining episodes (the paper's curves settle after about 8)."""
+    workers: int = 2
+    """Processes the retrainings are split over, each a batched trainer with ``threads`` torch
+    threads (nothing else runs during this stage, so 2 uses both cores of a laptop). The split
+    changes the wall time, not the curves."""
 
 
 @dataclass

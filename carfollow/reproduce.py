@@ -18,9 +18,12 @@ records a hash of them and is redone when a model was re-fitted since):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import platform
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -42,18 +45,64 @@ log = logging.getLogger("carfollow.reproduce")
 
 
 class Stages:
-    """Runs named stages, times them, and remembers which were reused from an earlier run."""
+    """Runs named stages and times them. Every invocation's times go to a ledger file as each stage
+    ends (or is interrupted), so that a run done in pieces (``make reproduce`` resumed after an
+    interruption) reports what all its pieces cost, not just the last one."""
 
-    def __init__(self):
+    def __init__(self, ledger: Path):
         self.seconds: dict[str, float] = {}
+        self.ledger = Path(ledger)
+        self.history = json.loads(self.ledger.read_text())["invocations"] if self.ledger.exists() else []
+        self.entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": self.seconds, "interrupted": None}
 
     def run(self, name: str, fn, *args, **kwargs):
         log.info("stage %s: start", name)
         t0 = time.perf_counter()
-        out = fn(*args, **kwargs)
-        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+        try:
+            out = fn(*args, **kwargs)
+        except BaseException:
+            self.entry["interrupted"] = name
+            raise
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.save()
         log.info("stage %s: done in %.1f s", name, self.seconds[name])
         return out
+
+    def save(self) -> None:
+        self.ledger.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.ledger.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"invocations": self.history + [self.entry]}, indent=1))
+        tmp.replace(self.ledger)
+
+    def summary(self) -> dict:
+        """Seconds per stage summed over every invocation of this output folder (this one included)."""
+        total: dict[str, float] = {}
+        for inv in self.history + [self.entry]:
+            for k, v in inv["stages"].items():
+                if k != "total":
+                    total[k] = total.get(k, 0.0) + v
+        total["total"] = sum(total.values())
+        return {"invocations": len(self.history) + 1, "stages": total,
+                "interrupted": [inv["interrupted"] for inv in self.history if inv["interrupted"]]}
+
+
+@contextlib.contextmanager
+def interrupt_on_signals():
+    """SIGTERM / SIGHUP (a closed terminal, a cluster's time limit) raise KeyboardInterrupt, so that
+    the interrupted stage's time is recorded before the process ends."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def model_kind(model_name: str) -> str:
@@ -193,13 +242,18 @@ def versions() -> dict[str, str]:
 
 def run(cfg: DictConfig, out: Path) -> dict:
     """The pipeline, callable without Hydra's app wrapper (the miniature test does so)."""
+    with interrupt_on_signals():
+        return _run(cfg, out)
+
+
+def _run(cfg: DictConfig, out: Path) -> dict:
     from .report import write_report
 
     set_threads(cfg.threads)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     runs = out / "runs"
-    stages = Stages()
+    stages = Stages(out / "stages" / "timings.json")
     t_start = time.perf_counter()
 
     ds = stages.run("data", dataset_from_config, cfg.data)
@@ -212,7 +266,8 @@ def run(cfg: DictConfig, out: Path) -> dict:
     adapt = None
     if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
         adapt = stages.run("adapt", adaptivity.run_adaptivity, ds, fitted[cfg.adaptivity.model],
-                           cfg.adaptivity, cfg.seed, out / "stages" / "adaptivity", runs / "tensorboard-adaptivity")
+                           cfg.adaptivity, cfg.seed, out / "stages" / "adaptivity", runs / "tensorboard-adaptivity",
+                           threads=cfg.threads, progress=cfg.progress)
     results = {
         "profile": cfg.name, "description": cfg.description, "data": {
             "name": cfg.data.name, "source": ds.source, "n_drivers": described["n_drivers"],
@@ -223,7 +278,9 @@ def run(cfg: DictConfig, out: Path) -> dict:
     }
     stages.run("report", write_report, results, ds, out, cfg)
     stages.seconds["total"] = time.perf_counter() - t_start
+    stages.save()
     results["timings"] = stages.seconds
+    results["timings_all_invocations"] = stages.summary()
     (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
     write_report(results, ds, out, cfg, figures=False)  # again, now with every stage's time
     log.info("report: %s  (TensorBoard: .venv/bin/tensorboard --logdir %s)", out / "REPORT.md", runs)

@@ -3,12 +3,17 @@
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
+from carfollow.data.source import dataset_from_config
+from carfollow.experiments.adaptivity import run_adaptivity
 from carfollow.models import load_checkpoint
+from carfollow.reproduce import Stages
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR
 
@@ -36,6 +41,15 @@ def test_miniature_pipeline_every_stage(tmp_path):
     assert {"paper", "calibration", "last"} <= set(saved["models"]["ddpg_v"]["selection"])
     runs = saved["adaptivity"]["runs"]
     assert len(runs) == 3 and len(runs[0]["spacing_rmspe"]) == 1 + 2  # before + 2 episodes
+    # Split over processes (tiny: 2 workers, groups of 2 and 1) the curves are those of one batch.
+    one = run_adaptivity(dataset_from_config(cfg.data), saved["models"]["ddpg_vrt"],
+                         OmegaConf.merge(cfg.adaptivity, {"workers": 1}), cfg.seed, tmp_path / "one", None,
+                         progress=False)
+    assert saved["adaptivity"]["workers"] == 2 and one["workers"] == 1
+    for split, batched in zip(one["runs"], runs):
+        assert (split["source"], split["target"]) == (batched["source"], batched["target"])
+        for key in ("spacing_rmspe", "validation_speed_rmspe"):
+            assert split[key] == pytest.approx(batched[key], rel=1e-4), key
     report = (tmp_path / "REPORT.md").read_text()
     for needle in ("Table 1", "Table 4", "Figure 7", "Figure 9", "Figure 10", "What this run supports",
                    "Wall time per stage"):
@@ -50,6 +64,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     again = reproduce(cfg, tmp_path)
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp
     assert again["models"]["idm"]["intra"] == results["models"]["idm"]["intra"]
+    assert again["timings_all_invocations"]["invocations"] == 2
+    assert again["timings_all_invocations"]["stages"]["calibrate"] > again["timings"]["calibrate"]
 
     # A model re-fitted since (same checkpoint path, new weights) is scored again, not reused.
     d0 = sorted(drivers)[0]
@@ -67,6 +83,25 @@ def test_miniature_pipeline_every_stage(tmp_path):
     assert refit["models"]["idm"]["inter"]["spacing_rmspe"][row] != results["models"]["idm"]["inter"]["spacing_rmspe"][row]
     assert refit["models"]["rnn"]["inter"] == results["models"]["rnn"]["inter"]  # untouched: reused
     assert refit["adaptivity"]["runs"][0]["spacing_rmspe"][0] != results["adaptivity"]["runs"][0]["spacing_rmspe"][0]
+
+
+def test_stage_ledger_adds_up_invocations_and_records_interruptions(tmp_path):
+    ledger = tmp_path / "stages" / "timings.json"
+
+    def interrupted():
+        time.sleep(0.05)
+        raise KeyboardInterrupt
+
+    first = Stages(ledger)
+    first.run("data", time.sleep, 0.02)
+    with pytest.raises(KeyboardInterrupt):
+        first.run("calibrate", interrupted)
+    second = Stages(ledger)
+    second.run("calibrate", time.sleep, 0.02)
+    summary = second.summary()
+    assert summary["invocations"] == 2 and summary["interrupted"] == ["calibrate"]
+    assert summary["stages"]["calibrate"] >= 0.07 and summary["stages"]["data"] >= 0.02
+    assert len(json.loads(ledger.read_text())["invocations"]) == 2
 
 
 def test_submitit_local_launcher(tmp_path):

@@ -2,8 +2,9 @@
 
 Three drivers are drawn (seeded); each one's trained agent is retrained on two other drivers and,
 for completeness, on itself. As in the paper, the replay buffer starts empty, so the first
-``replay_start`` steps explore without learning. All nine retrainings run as one batched trainer
-(K = 9), each under its own id ``source>target`` so that their random streams differ.
+``replay_start`` steps explore without learning. The nine retrainings run as batched trainers,
+split over ``workers`` processes (one trainer each); each retraining has its own id
+``source>target`` so that its random streams differ from the others' and do not depend on the split.
 
 What the retrained agent starts from: the actor the source run kept (its selected episode) and
 the critic of the source run's last episode (the policy checkpoint holds only the actor; the
@@ -72,8 +73,69 @@ def _load_source_weights(trainer: BatchTrainer, runs: list[tuple[str, str]], che
     trainer.reference["initial"] = trainer._score(trainer.policy())
 
 
-def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir: Path) -> dict:
-    """``fitted``: the DDPG model's entry of the calibration stage (checkpoints per driver)."""
+def split_runs(runs: list[tuple[str, str]], ds: Dataset, workers: int) -> list[list[tuple[str, str]]]:
+    """The retrainings in at most ``workers`` groups of about equal work (the target's samples),
+    each group in pick order. Agents train independently of who else is in their batch, so the
+    grouping changes the wall time, not the results (tests/test_ddpg.py checks that)."""
+    groups: list[list[int]] = [[] for _ in range(max(1, min(workers, len(runs))))]
+    load = [0] * len(groups)
+    samples = {t: sum(len(p) for p in ds.select(t, split="calibration").periods) for _, t in runs}
+    for i in sorted(range(len(runs)), key=lambda i: -samples[runs[i][1]]):
+        g = load.index(min(load))
+        groups[g].append(i)
+        load[g] += samples[runs[i][1]]
+    return [[runs[i] for i in sorted(g)] for g in groups if g]
+
+
+def _state_path(out: Path, group: int, n_groups: int) -> Path:
+    return out / ("train_state.pt" if n_groups == 1 else f"train_state-{group + 1}of{n_groups}.pt")
+
+
+def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, str], sources: str, episodes: int,
+             seed: int, state_path: Path, log_dir: Path, threads: int, progress: bool) -> list[dict]:
+    """One batched trainer over ``runs``; returns one record per run (the curves of Figure 10).
+    Runs in a worker process when the retrainings are split, so it sets its own threads and logging."""
+    import torch
+
+    torch.set_num_threads(threads)
+    if not logging.getLogger().handlers:  # a fresh worker process: log like the parent does
+        logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+    sources_path = state_path.with_suffix(".sources")
+    if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
+        stale = state_path.with_suffix(".pt.stale")
+        log.info("adaptivity: %s was not trained from these source models; kept as %s, starting afresh",
+                 state_path, stale.name)
+        state_path.replace(stale)
+    ids = [f"{s}>{t}" for s, t in runs]
+    periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
+    data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)
+    first = load_checkpoint(checkpoints[runs[0][0]])
+    model_cfg = replace(DDPGConfig(**first["ddpg_config"]), episodes=episodes,
+                        max_agents_per_batch=max(len(runs), 1), name=f"{first['ddpg_config']['name']}_adapt")
+    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=progress)
+    if not state_path.exists():
+        _load_source_weights(trainer, runs, checkpoints)
+        state_path.parent.mkdir(parents=True, exist_ok=True)
+        sources_path.write_text(sources)
+    log.info("adaptivity: %d retrainings of %s for %d episodes (%s)", len(runs), model_cfg.name, episodes,
+             ", ".join(ids))
+    trainer.run(resume=True)
+    records = []
+    for k, (s, t) in enumerate(runs):
+        init = {split: m[k] for split, m in trainer.reference["initial"].items()}
+        hist = trainer.history[k]
+        rec = {"source": s, "target": t}
+        for split, key in (("calibration", ""), ("validation", "validation_")):
+            for metric in ("spacing_rmspe", "speed_rmspe"):
+                rec[key + metric] = [init[split][metric]] + [h[split][metric] for h in hist]
+        records.append(rec)
+    return records
+
+
+def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir: Path, threads: int = 1,
+                   progress: bool = True) -> dict:
+    """``fitted``: the DDPG model's entry of the calibration stage (checkpoints per driver).
+    ``cfg.workers`` processes share the retrainings, each with ``threads`` torch threads."""
     out = Path(out)
     result_path = out / "adaptivity.json"
     checkpoints = fitted["checkpoints"]
@@ -89,37 +151,24 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
             return saved
         log.info("adaptivity: %s does not record these source models (re-fitted since, or written by an "
                  "older version); retraining", result_path)
-    state_path, sources_path = out / "train_state.pt", out / "train_state.sources"
-    if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
-        stale = state_path.with_suffix(".pt.stale")
-        log.info("adaptivity: %s was not trained from these source models; kept as %s, starting afresh",
-                 state_path, stale.name)
-        state_path.replace(stale)
-    ids = [f"{s}>{t}" for s, t in runs]
-    periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
-    data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = split_runs(runs, ds, cfg.workers)
+    jobs = [(g, ds.select(sorted({t for _, t in g})), checkpoints, sources, cfg.episodes, seed,
+             _state_path(out, i, len(groups)), log_dir, threads, progress) for i, g in enumerate(groups)]
+    if len(groups) == 1:
+        parts = [_retrain(*jobs[0])]
+    else:
+        from joblib import Parallel, delayed
+
+        log.info("adaptivity: %d retrainings in %d processes (%s)", len(runs), len(groups),
+                 " | ".join(str(len(g)) for g in groups))
+        parts = Parallel(n_jobs=len(groups), backend="loky")(delayed(_retrain)(*job) for job in jobs)
+    by_run = {(r["source"], r["target"]): r for part in parts for r in part}
+    records = [by_run[r] for r in runs]
     first = load_checkpoint(checkpoints[runs[0][0]])
-    model_cfg = replace(DDPGConfig(**first["ddpg_config"]), episodes=cfg.episodes,
-                        max_agents_per_batch=max(len(runs), 1), name=f"{first['ddpg_config']['name']}_adapt")
-    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=True)
-    if not state_path.exists():
-        _load_source_weights(trainer, runs, checkpoints)
-        out.mkdir(parents=True, exist_ok=True)
-        sources_path.write_text(sources)
-    log.info("adaptivity: %d retrainings of %s for %d episodes", len(runs), model_cfg.name, cfg.episodes)
-    trainer.run(resume=True)
-    records = []
-    for k, (s, t) in enumerate(runs):
-        init = {split: m[k] for split, m in trainer.reference["initial"].items()}
-        hist = trainer.history[k]
-        rec = {"source": s, "target": t}
-        for split, key in (("calibration", ""), ("validation", "validation_")):
-            for metric in ("spacing_rmspe", "speed_rmspe"):
-                rec[key + metric] = [init[split][metric]] + [h[split][metric] for h in hist]
-        records.append(rec)
-    result = {"model": model_cfg.name, "episodes": cfg.episodes, "runs": records, "sources": sources,
+    result = {"model": f"{first['ddpg_config']['name']}_adapt", "episodes": cfg.episodes, "runs": records,
+              "sources": sources, "workers": len(groups),
               "note": "curves are on the target driver's retraining (calibration) periods; episode 0 is the "
                       "source model before retraining"}
-    out.mkdir(parents=True, exist_ok=True)
     result_path.write_text(json.dumps(result, indent=2))
     return result

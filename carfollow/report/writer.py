@@ -235,9 +235,20 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         c = r["collisions"]
         inter = f"{c['inter']}/{c['inter_periods']}" if "inter" in c else "–"
         lines.append(f"| {F.label(m)} | {c['validation']}/{c['validation_periods']} | {inter} |")
-    lines += ["", "## Wall time per stage", "", "| Stage | seconds |", "|---|---|"]
-    for k, v in (results.get("timings") or {}).items():
-        lines.append(f"| {k} | {v:.0f} |")
+    lines += ["", "## Wall time per stage", ""]
+    timings, every = results.get("timings") or {}, results.get("timings_all_invocations")
+    if every and every["invocations"] > 1:
+        lines += [f"This output folder was produced by {every['invocations']} invocations (an interrupted run "
+                  "resumed; interrupted during: " + (", ".join(every["interrupted"]) or "none") + "). Stages "
+                  "reused from earlier invocations take little time in later ones; the sum is what the run "
+                  "cost, including any work an interruption lost. Each invocation: `stages/timings.json`.", "",
+                  "| Stage | this invocation, s | all invocations, s |", "|---|---|---|"]
+        for k, v in every["stages"].items():
+            lines.append(f"| {k} | {timings.get(k, 0.0):.0f} | {v:.0f} |")
+    else:
+        lines += ["| Stage | seconds |", "|---|---|"]
+        for k, v in timings.items():
+            lines.append(f"| {k} | {v:.0f} |")
     lines += ["", "## Configuration and versions", "", "```json", json.dumps(results["versions"], indent=1), "```", "",
               "<details><summary>Resolved configuration</summary>", "", "```yaml",
               OmegaConf.to_yaml(OmegaConf.create(results["config"])), "```", "</details>", "",
