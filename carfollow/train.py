@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,45 @@ def set_threads(n: int) -> None:
         torch.set_num_interop_threads(max(1, n))
     except RuntimeError:  # already set in this process
         pass
+
+
+class FitClock:
+    """Seconds a job has spent fitting over all its invocations (an interrupted job resumes from its
+    checkpoints, and what it cost before counts too). The running total is rewritten every
+    ``every`` seconds by a daemon thread and when the fit ends or fails, so a killed job's count
+    loses at most ``every`` seconds."""
+
+    def __init__(self, path: Path, every: float = 30.0):
+        self.path, self.every = Path(path), float(every)
+        prior = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.before = float(prior.get("seconds", 0.0))
+        self.invocations = int(prior.get("invocations", 0)) + 1
+
+    @property
+    def this(self) -> float:
+        """Seconds of this invocation."""
+        return time.perf_counter() - self._t0
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"seconds": self.before + self.this, "invocations": self.invocations}))
+        os.replace(tmp, self.path)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            self.save()
+
+    def __enter__(self) -> FitClock:
+        self._t0 = time.perf_counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name="fit-clock")
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.save()
 
 
 def resolve_drivers(ds: Dataset, driver: str) -> list[str]:
@@ -92,13 +132,18 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
              ds.select(drivers).minutes)
     task = FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=cfg.seed, out_dir=out_dir,
                    log_dir=out_dir / "tb", config_yaml=config_yaml, force=cfg.force, progress=cfg.progress)
-    t0 = time.perf_counter()
-    checkpoints = kind.fit(task)
-    fit_s = time.perf_counter() - t0
+    clock_path = out_dir / "fit_time.json"
+    if cfg.force:
+        clock_path.unlink(missing_ok=True)
+    with FitClock(clock_path) as clock:
+        checkpoints = kind.fit(task)
+    fit_s = clock.this
     scores = score_checkpoints(ds, checkpoints)
     result = {
         "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
         "seed": cfg.seed, "fit_seconds": fit_s,
+        # with the invocations an interruption cut short (including work they lost)
+        "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
         "checkpoints": {d: str(p) for d, p in checkpoints.items()},
         "drivers": scores,
     }

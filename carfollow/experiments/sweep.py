@@ -83,5 +83,6 @@ def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
         entry = out.setdefault(job.model, {"kind": m["kind"], "drivers": {}, "checkpoints": {}, "fit_seconds": 0.0})
         entry["drivers"].update(m["drivers"])
         entry["checkpoints"].update(m["checkpoints"])
-        entry["fit_seconds"] += m["fit_seconds"]
+        # over all the job's invocations where recorded (a job resumed after an interruption)
+        entry["fit_seconds"] += m.get("fit_seconds_all", m["fit_seconds"])
     return out

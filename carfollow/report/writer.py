@@ -75,7 +75,7 @@ def table1_md(t1: dict) -> str:
 
 def headline_md(results: dict) -> str:
     lines = ["| Model | intra spacing RMSPE | intra speed RMSPE | inter spacing RMSPE | inter speed RMSPE | "
-             "collisions (intra) | fit time (s) |", "|---|---|---|---|---|---|---|"]
+             "collisions (intra) | fit time, job-seconds |", "|---|---|---|---|---|---|---|"]
     for m, r in results["models"].items():
         im, xm = r.get("intra_mean", {}), r.get("inter_mean", {})
 
