@@ -39,44 +39,70 @@ from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
 from .models.checkpoint import fingerprint
-from .train import CONF_DIR, set_threads
+from .runtime import prepare_process
+from .train import CONF_DIR
 
 log = logging.getLogger("carfollow.reproduce")
 
 
 class Stages:
-    """Runs named stages and times them. Every invocation's times go to a ledger file as each stage
-    ends (or is interrupted), so that a run done in pieces (``make reproduce`` resumed after an
-    interruption) reports what all its pieces cost, not just the last one."""
+    """Runs named stages and times them. Every invocation's times go to a ledger file when a stage
+    ends or fails, and every ``every`` seconds while it runs (a daemon thread), so that a run done
+    in pieces (``make reproduce`` resumed after an interruption, even a ``kill -9``) reports what
+    all its pieces cost, not just the last one's."""
 
-    def __init__(self, ledger: Path):
+    def __init__(self, ledger: Path, every: float = 30.0):
         self.seconds: dict[str, float] = {}
-        self.ledger = Path(ledger)
+        self.ledger, self.every = Path(ledger), float(every)
         self.history = json.loads(self.ledger.read_text())["invocations"] if self.ledger.exists() else []
-        self.entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": self.seconds, "interrupted": None}
+        # "running": the stage under way; left set in the ledger when the invocation is cut short
+        self.entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": self.seconds, "running": None}
+        self._lock = threading.Lock()
+        self._t0 = 0.0
 
     def run(self, name: str, fn, *args, **kwargs):
         log.info("stage %s: start", name)
-        t0 = time.perf_counter()
+        with self._lock:
+            self.entry["running"], self._t0 = name, time.perf_counter()
+            self._before = self.seconds.get(name, 0.0)
+        stop = threading.Event()
+        beat = threading.Thread(target=self._beat, args=(stop,), daemon=True, name="stage-clock")
+        beat.start()
         try:
             out = fn(*args, **kwargs)
-        except BaseException:
-            self.entry["interrupted"] = name
-            raise
         finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            stop.set()
+            beat.join()
+            self._tick()
             self.save()
+        with self._lock:
+            self.entry["running"] = None
+        self.save()
         log.info("stage %s: done in %.1f s", name, self.seconds[name])
         return out
 
+    def _tick(self) -> None:
+        with self._lock:
+            name = self.entry["running"]
+            if name is not None:
+                self.seconds[name] = self._before + time.perf_counter() - self._t0
+
+    def _beat(self, stop: threading.Event) -> None:
+        while not stop.wait(self.every):
+            self._tick()
+            self.save()
+
     def save(self) -> None:
+        with self._lock:
+            text = json.dumps({"invocations": self.history + [self.entry]}, indent=1)
         self.ledger.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ledger.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"invocations": self.history + [self.entry]}, indent=1))
+        tmp = self.ledger.with_suffix(f".{threading.get_ident()}.tmp")
+        tmp.write_text(text)
         tmp.replace(self.ledger)
 
     def summary(self) -> dict:
-        """Seconds per stage summed over every invocation of this output folder (this one included)."""
+        """Seconds per stage summed over every invocation of this output folder (this one included),
+        and the stages earlier invocations were cut short in."""
         total: dict[str, float] = {}
         for inv in self.history + [self.entry]:
             for k, v in inv["stages"].items():
@@ -84,7 +110,7 @@ class Stages:
                     total[k] = total.get(k, 0.0) + v
         total["total"] = sum(total.values())
         return {"invocations": len(self.history) + 1, "stages": total,
-                "interrupted": [inv["interrupted"] for inv in self.history if inv["interrupted"]]}
+                "interrupted": [inv["running"] for inv in self.history if inv.get("running")]}
 
 
 @contextlib.contextmanager
@@ -249,7 +275,7 @@ def run(cfg: DictConfig, out: Path) -> dict:
 def _run(cfg: DictConfig, out: Path) -> dict:
     from .report import write_report
 
-    set_threads(cfg.threads)
+    prepare_process(cfg.threads)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     runs = out / "runs"

@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
@@ -29,20 +28,11 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .models import FitTask, get_kind, load_policy
+from .runtime import prepare_process
 from .sim.scoring import score_policy
 
 log = logging.getLogger("carfollow.train")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
-
-
-def set_threads(n: int) -> None:
-    """Pin torch's thread pools so parallel sweep jobs on a small machine do not oversubscribe."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(n))
-    torch.set_num_threads(max(1, n))
-    try:
-        torch.set_num_interop_threads(max(1, n))
-    except RuntimeError:  # already set in this process
-        pass
 
 
 class FitClock:
@@ -109,7 +99,7 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
 
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The job, callable without Hydra's launcher (tests compose a config and call this)."""
-    set_threads(cfg.threads)
+    prepare_process(cfg.threads)
     out_dir = Path(out_dir)
     metrics_path = out_dir / "metrics.json"
     if metrics_path.exists() and not cfg.force:

@@ -40,6 +40,7 @@ from carfollow.data import Dataset, Period
 from carfollow.models.ddpg.config import DDPGConfig
 from carfollow.models.ddpg.env import ReplayEnv
 from carfollow.models.ddpg.trainer import BatchTrainer
+from carfollow.runtime import prepare_process
 
 TARGET_K1, TARGET_K20 = 2.0, 10.0
 
@@ -145,7 +146,7 @@ def main() -> None:
     steps = args.steps or (1500 if args.quick else 5000)
     repeats = args.repeats or (1 if args.quick else 3)
     n_periods, length = 10, 301  # 3000 steps per episode
-    torch.set_num_threads(1)
+    prepare_process(1)  # one thread; freed memory kept for reuse, as in the pipeline
 
     runs: dict[str, list[dict]] = {"ours K=1": [], "ours K=20": [], "SB3 DDPG": []}
     for r in range(repeats):

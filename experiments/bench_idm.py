@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 from carfollow.data import PeriodBatch, load_dataset
 from carfollow.models.calibrate_ga import SpacingObjective, calibrate
 from carfollow.models.idm import IDMConfig, IDMPolicy
+from carfollow.runtime import prepare_process
 from carfollow.sim import simulator
 from carfollow.sim.metrics import pooled_rmspe
 
@@ -82,7 +83,7 @@ def main() -> None:
     ap.add_argument("--baseline-generations", type=int, default=2,
                     help="random populations of 300 each baseline is timed on (default 2)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    prepare_process(1)  # one thread; freed memory kept for reuse, as in the pipeline
 
     label, periods = benchmark_driver(args.data, args.synthetic_path)
     lengths = [len(p) for p in periods]

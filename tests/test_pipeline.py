@@ -96,12 +96,27 @@ def test_stage_ledger_adds_up_invocations_and_records_interruptions(tmp_path):
     first.run("data", time.sleep, 0.02)
     with pytest.raises(KeyboardInterrupt):
         first.run("calibrate", interrupted)
-    second = Stages(ledger)
-    second.run("calibrate", time.sleep, 0.02)
-    summary = second.summary()
-    assert summary["invocations"] == 2 and summary["interrupted"] == ["calibrate"]
-    assert summary["stages"]["calibrate"] >= 0.07 and summary["stages"]["data"] >= 0.02
-    assert len(json.loads(ledger.read_text())["invocations"]) == 2
+    # killed outright (no handler runs): the heartbeat has recorded the time up to its last beat
+    code = (f"import time; from carfollow.reproduce import Stages; "
+            f"Stages({str(ledger)!r}, every=0.02).run('calibrate', time.sleep, 60)")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            invs = json.loads(ledger.read_text())["invocations"]
+            if len(invs) == 2 and invs[1]["stages"].get("calibrate", 0) >= 0.1:
+                break
+            time.sleep(0.02)
+    finally:
+        proc.kill()
+        proc.wait()
+    last = Stages(ledger)
+    last.run("calibrate", time.sleep, 0.02)
+    summary = last.summary()
+    assert summary["invocations"] == 3 and summary["interrupted"] == ["calibrate", "calibrate"]
+    assert summary["stages"]["calibrate"] >= 0.05 + 0.1 + 0.02 and summary["stages"]["data"] >= 0.02
+    assert summary["stages"]["total"] == pytest.approx(sum(v for k, v in summary["stages"].items() if k != "total"))
+    assert len(json.loads(ledger.read_text())["invocations"]) == 3
 
 
 def test_submitit_local_launcher(tmp_path):

@@ -25,6 +25,7 @@ from ..models.checkpoint import fingerprint, load_checkpoint
 from ..models.ddpg.config import DDPGConfig
 from ..models.ddpg.networks import mlp_views
 from ..models.ddpg.trainer import BatchTrainer
+from ..runtime import prepare_process
 
 log = logging.getLogger(__name__)
 
@@ -95,9 +96,7 @@ def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, st
              seed: int, state_path: Path, log_dir: Path, threads: int, progress: bool) -> list[dict]:
     """One batched trainer over ``runs``; returns one record per run (the curves of Figure 10).
     Runs in a worker process when the retrainings are split, so it sets its own threads and logging."""
-    import torch
-
-    torch.set_num_threads(threads)
+    prepare_process(threads)
     if not logging.getLogger().handlers:  # a fresh worker process: log like the parent does
         logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
     sources_path = state_path.with_suffix(".sources")

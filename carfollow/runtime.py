@@ -1,0 +1,61 @@
+"""Process-wide settings for compute-bound jobs: torch's thread pools and the C allocator.
+
+Every process that fits or evaluates models (a calibration job, the reproduce pipeline, an
+adaptivity worker, the benchmarks) calls :func:`prepare_process` first.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import sys
+
+import torch
+
+log = logging.getLogger(__name__)
+
+# glibc's mallopt() parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_MAX = 32 << 20  # the largest value glibc accepts on 64-bit systems
+_TRIM_THRESHOLD = 1 << 30
+
+
+def set_threads(n: int) -> None:
+    """Pin torch's thread pools so parallel sweep jobs on a small machine do not oversubscribe."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(n))
+    torch.set_num_threads(max(1, n))
+    try:
+        torch.set_num_interop_threads(max(1, n))
+    except RuntimeError:  # already set in this process
+        pass
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed blocks for reuse instead of handing them back to the kernel.
+
+    By default glibc serves each block above a moving threshold (128 KiB up to 32 MiB) with a fresh
+    ``mmap`` and returns the top of the heap once twice that is free. A batched DDPG update
+    allocates and frees a few ``(K, hidden, minibatch)`` activations per step (2 MB for the
+    reaction-time variants' K = 20, 100 hidden units, minibatch 256), so every step paid page
+    faults and the kernel's zeroing of the fresh pages: about 200 faults per agent-step and a
+    third of the process's CPU time spent in the kernel (docs/performance.md). With both
+    thresholds pinned those blocks come back from the heap. The arithmetic is unchanged; the
+    process keeps its peak heap. Returns whether the setting took (False off glibc)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
+    if not ok:
+        log.debug("mallopt refused the allocator thresholds; freed memory goes back to the kernel")
+    return ok
+
+
+def prepare_process(threads: int) -> None:
+    """``threads`` torch threads, and freed memory kept for reuse (:func:`keep_freed_memory`)."""
+    set_threads(threads)
+    keep_freed_memory()
