@@ -97,8 +97,10 @@ def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, st
     """One batched trainer over ``runs``; returns one record per run (the curves of Figure 10).
     Runs in a worker process when the retrainings are split, so it sets its own threads and logging."""
     prepare_process(threads)
-    if not logging.getLogger().handlers:  # a fresh worker process: log like the parent does
-        logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+    if not logging.getLogger().handlers:  # a fresh worker process: log like the parent, and to a file
+        state_path.parent.mkdir(parents=True, exist_ok=True)
+        logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s",
+                            handlers=[logging.StreamHandler(), logging.FileHandler(state_path.with_suffix(".log"))])
     sources_path = state_path.with_suffix(".sources")
     if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
         stale = state_path.with_suffix(".pt.stale")
@@ -159,8 +161,8 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     else:
         from joblib import Parallel, delayed
 
-        log.info("adaptivity: %d retrainings in %d processes (%s)", len(runs), len(groups),
-                 " | ".join(str(len(g)) for g in groups))
+        log.info("adaptivity: %d retrainings in %d processes (%s); their logs: %s", len(runs), len(groups),
+                 " | ".join(str(len(g)) for g in groups), out / "train_state-*.log")
         parts = Parallel(n_jobs=len(groups), backend="loky")(delayed(_retrain)(*job) for job in jobs)
     by_run = {(r["source"], r["target"]): r for part in parts for r in part}
     records = [by_run[r] for r in runs]
