@@ -40,10 +40,13 @@ tensorboard: ## TensorBoard of every reproduce run (LOGDIR=runs for jobs started
 bench-ddpg: ## DDPG trainer throughput vs Stable-Baselines3 (needs `make setup-bench`)
 	$(PY) experiments/bench_ddpg.py
 
+bench-ddpg-rt: ## Reaction-time DDPG update speed, glibc's allocator defaults vs the pipeline's
+	$(PY) experiments/bench_ddpg_rt.py
+
 bench-idm: ## Time of one driver's full IDM GA calibration (12 runs)
 	$(PY) experiments/bench_idm.py
 
-bench: bench-ddpg bench-idm ## All benchmarks
+bench: bench-ddpg bench-ddpg-rt bench-idm ## All benchmarks
 
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
@@ -52,4 +55,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-idm bench lint clean
+.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-idm bench lint clean

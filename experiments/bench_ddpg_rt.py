@@ -1,5 +1,6 @@
 """Learning-phase speed of the reaction-time DDPG variants (DDPGvRT / DDPGsRT shapes: 10 states of
-history, 100 hidden units, minibatch 256, K = 20 agents in lockstep), with glibc's default
+history, 100 hidden units, minibatch 256, K = 20 agents in lockstep; ``--history 1 --hidden 30``
+for DDPGv / DDPGs), with glibc's default
 allocator settings against the pipeline's (``carfollow.runtime.keep_freed_memory``), side by side.
 
     python experiments/bench_ddpg_rt.py             # 3 interleaved repeats
@@ -43,7 +44,7 @@ def load_periods(data: str | None, periods: int, length: int) -> list:
     return [p for d in ds.drivers[:20] for p in ds.select(d, split="calibration").periods[:periods]]
 
 
-def measure(keep: bool, periods: int, length: int, data: str | None) -> dict:
+def measure(keep: bool, periods: int, length: int, data: str | None, history: int, hidden: int) -> dict:
     """Runs in the child process."""
     import resource
     import time
@@ -63,7 +64,7 @@ def measure(keep: bool, periods: int, length: int, data: str | None) -> dict:
     drivers = ds.drivers
     K = len(drivers)
     replay_start = 300
-    cfg = DDPGConfig(name="rt", history=10, hidden=100, episodes=2, replay_start=replay_start,
+    cfg = DDPGConfig(name="rt", history=history, hidden=hidden, episodes=2, replay_start=replay_start,
                      max_agents_per_batch=K)
     trainer = BatchTrainer(cfg, drivers, ds, 0, Path(os.devnull), progress=False)
     torch.set_flush_denormal(True)
@@ -78,10 +79,11 @@ def measure(keep: bool, periods: int, length: int, data: str | None) -> dict:
             "faults": r1.ru_minflt - r0.ru_minflt, "checksum": float(trainer.learner.params.double().sum())}
 
 
-def child(keep: bool, periods: int, length: int, data: str | None) -> dict:
+def child(keep: bool, periods: int, length: int, data: str | None, history: int, hidden: int) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, __file__, "--child", "keep" if keep else "default",
-                          "--periods", str(periods), "--length", str(length)] + (["--data", data] if data else []),
+                          "--periods", str(periods), "--length", str(length), "--history", str(history),
+                          "--hidden", str(hidden)] + (["--data", data] if data else []),
                          check=True, capture_output=True, text=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -93,21 +95,23 @@ def main() -> None:
     ap.add_argument("--child", choices=["keep", "default"], help=argparse.SUPPRESS)
     ap.add_argument("--periods", type=int, default=4, help="periods per agent (default 4)")
     ap.add_argument("--length", type=int, default=401, help="samples per stand-in period (default 401)")
+    ap.add_argument("--history", type=int, default=10, help="states the actor reads (default 10: the RT variants)")
+    ap.add_argument("--hidden", type=int, default=100, help="hidden units (default 100: the RT variants; DDPGv: 30)")
     ap.add_argument("--data", help="a dataset with >= 20 drivers to take the periods from (default: stand-ins)")
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(measure(args.child == "keep", args.periods, args.length, args.data)))
+        print(json.dumps(measure(args.child == "keep", args.periods, args.length, args.data, args.history, args.hidden)))
         return
     repeats = args.repeats or (1 if args.quick else 3)
     periods = 2 if args.quick else args.periods
     runs: dict[str, list[dict]] = {"glibc defaults": [], "freed memory kept": []}
     for r in range(repeats):
-        runs["glibc defaults"].append(child(False, periods, args.length, args.data))
-        runs["freed memory kept"].append(child(True, periods, args.length, args.data))
+        runs["glibc defaults"].append(child(False, periods, args.length, args.data, args.history, args.hidden))
+        runs["freed memory kept"].append(child(True, periods, args.length, args.data, args.history, args.hidden))
         print(f"repeat {r + 1}/{repeats}: " + ", ".join(f"{k} {v[-1]['rate']:.0f}/s" for k, v in runs.items()),
               flush=True)
     what = f"{args.data}, {periods} calibration periods per driver" if args.data else "stand-in periods"
-    print(f"\nDDPGvRT shapes, K = 20, {what}, one learning episode of {runs['glibc defaults'][0]['agent_steps']} "
+    print(f"\nhistory {args.history}, {args.hidden} hidden units, K = 20, {what}, one learning episode of {runs['glibc defaults'][0]['agent_steps']} "
           f"agent-steps, median of {repeats}:\n")
     print(f"{'allocator':20s} {'agent-steps/s':>14s} {'per CPU-s':>10s} {'user s':>7s} {'sys s':>6s} {'faults':>10s}")
     med = {}

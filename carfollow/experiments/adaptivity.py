@@ -93,14 +93,17 @@ def _state_path(out: Path, group: int, n_groups: int) -> Path:
 
 
 def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, str], sources: str, episodes: int,
-             seed: int, state_path: Path, log_dir: Path, threads: int, progress: bool) -> list[dict]:
+             seed: int, state_path: Path, log_dir: Path, threads: int, progress: bool, worker: bool) -> list[dict]:
     """One batched trainer over ``runs``; returns one record per run (the curves of Figure 10).
-    Runs in a worker process when the retrainings are split, so it sets its own threads and logging."""
-    prepare_process(threads)
-    if not logging.getLogger().handlers:  # a fresh worker process: log like the parent, and to a file
+    In a ``worker`` process (the retrainings split) it sets its own threads and logging."""
+    if worker:
+        prepare_process(threads)
+        # like the parent's log lines, to the terminal and a file beside the state; force: a reused
+        # worker still holds the handlers of an earlier call
         state_path.parent.mkdir(parents=True, exist_ok=True)
         logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s",
-                            handlers=[logging.StreamHandler(), logging.FileHandler(state_path.with_suffix(".log"))])
+                            handlers=[logging.StreamHandler(), logging.FileHandler(state_path.with_suffix(".log"))],
+                            force=True)
     sources_path = state_path.with_suffix(".sources")
     if state_path.exists() and (not sources_path.exists() or sources_path.read_text() != sources):
         stale = state_path.with_suffix(".pt.stale")
@@ -155,7 +158,8 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     out.mkdir(parents=True, exist_ok=True)
     groups = split_runs(runs, ds, cfg.workers)
     jobs = [(g, ds.select(sorted({t for _, t in g})), checkpoints, sources, cfg.episodes, seed,
-             _state_path(out, i, len(groups)), log_dir, threads, progress) for i, g in enumerate(groups)]
+             _state_path(out, i, len(groups)), log_dir, threads, progress, len(groups) > 1)
+            for i, g in enumerate(groups)]
     if len(groups) == 1:
         parts = [_retrain(*jobs[0])]
     else:
