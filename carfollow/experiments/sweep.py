@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -69,7 +70,39 @@ def run_sweep(models: list[str], drivers: list[str], seed: int, runs: Path, data
     log.info("sweep: %s", " ".join(cmd[3:6]))
     log.debug("command: %s", " ".join(cmd))
     full_env = {**os.environ, "OMP_NUM_THREADS": str(threads), **(env or {})}
-    subprocess.run(cmd, check=True, env=full_env)
+    run_in_group(cmd, full_env)
+
+
+def run_in_group(cmd: list[str], env: dict | None = None, grace: float = 10.0) -> None:
+    """Run ``cmd`` in a process group of its own and wait for it. If the wait is interrupted
+    (Ctrl-C, or SIGTERM turned into KeyboardInterrupt by the pipeline), the whole group is ended,
+    not just ``cmd``: the joblib launcher's worker processes outlive a killed parent and would
+    go on training, racing a resumed run for the same checkpoints."""
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    try:
+        rc = proc.wait()
+    except BaseException:
+        stop_group(proc, grace)
+        raise
+    if rc:
+        raise subprocess.CalledProcessError(rc, cmd)
+
+
+def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """SIGTERM to ``proc``'s process group, SIGKILL to whatever is left of it after ``grace`` s."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        pass
+    try:  # the workers too, whether or not the leader is gone
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
