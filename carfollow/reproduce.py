@@ -18,12 +18,9 @@ records a hash of them and is redone when a model was re-fitted since):
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import platform
-import signal
-import threading
 import time
 from pathlib import Path
 
@@ -38,97 +35,12 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
+from .ledger import Stages, interrupt_on_signals
 from .models.checkpoint import fingerprint
 from .runtime import prepare_process
 from .train import CONF_DIR
 
 log = logging.getLogger("carfollow.reproduce")
-
-
-class Stages:
-    """Runs named stages and times them. Every invocation's times go to a ledger file when a stage
-    ends or fails, and every ``every`` seconds while it runs (a daemon thread), so that a run done
-    in pieces (``make reproduce`` resumed after an interruption, even a ``kill -9``) reports what
-    all its pieces cost, not just the last one's."""
-
-    def __init__(self, ledger: Path, every: float = 30.0):
-        self.seconds: dict[str, float] = {}
-        self.ledger, self.every = Path(ledger), float(every)
-        self.history = json.loads(self.ledger.read_text())["invocations"] if self.ledger.exists() else []
-        # "running": the stage under way; left set in the ledger when the invocation is cut short
-        self.entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": self.seconds, "running": None}
-        self._lock = threading.Lock()
-        self._t0 = 0.0
-
-    def run(self, name: str, fn, *args, **kwargs):
-        log.info("stage %s: start", name)
-        with self._lock:
-            self.entry["running"], self._t0 = name, time.perf_counter()
-            self._before = self.seconds.get(name, 0.0)
-        stop = threading.Event()
-        beat = threading.Thread(target=self._beat, args=(stop,), daemon=True, name="stage-clock")
-        beat.start()
-        try:
-            out = fn(*args, **kwargs)
-        finally:
-            stop.set()
-            beat.join()
-            self._tick()
-            self.save()
-        with self._lock:
-            self.entry["running"] = None
-        self.save()
-        log.info("stage %s: done in %.1f s", name, self.seconds[name])
-        return out
-
-    def _tick(self) -> None:
-        with self._lock:
-            name = self.entry["running"]
-            if name is not None:
-                self.seconds[name] = self._before + time.perf_counter() - self._t0
-
-    def _beat(self, stop: threading.Event) -> None:
-        while not stop.wait(self.every):
-            self._tick()
-            self.save()
-
-    def save(self) -> None:
-        with self._lock:
-            text = json.dumps({"invocations": self.history + [self.entry]}, indent=1)
-        self.ledger.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.ledger.with_suffix(f".{threading.get_ident()}.tmp")
-        tmp.write_text(text)
-        tmp.replace(self.ledger)
-
-    def summary(self) -> dict:
-        """Seconds per stage summed over every invocation of this output folder (this one included),
-        and the stages earlier invocations were cut short in."""
-        total: dict[str, float] = {}
-        for inv in self.history + [self.entry]:
-            for k, v in inv["stages"].items():
-                if k != "total":
-                    total[k] = total.get(k, 0.0) + v
-        total["total"] = sum(total.values())
-        return {"invocations": len(self.history) + 1, "stages": total,
-                "interrupted": [inv["running"] for inv in self.history if inv.get("running")]}
-
-
-@contextlib.contextmanager
-def interrupt_on_signals():
-    """SIGTERM / SIGHUP (a closed terminal, a cluster's time limit) raise KeyboardInterrupt, so that
-    the interrupted stage's time is recorded before the process ends."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
 
 
 def model_kind(model_name: str) -> str:

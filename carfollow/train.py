@@ -16,8 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import threading
-import time
 from pathlib import Path
 
 import hydra
@@ -27,51 +25,13 @@ from omegaconf import DictConfig, OmegaConf
 from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
+from .ledger import FitClock
 from .models import FitTask, get_kind, load_policy
 from .runtime import prepare_process
 from .sim.scoring import score_policy
 
 log = logging.getLogger("carfollow.train")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
-
-
-class FitClock:
-    """Seconds a job has spent fitting over all its invocations (an interrupted job resumes from its
-    checkpoints, and what it cost before counts too). The running total is rewritten every
-    ``every`` seconds by a daemon thread and when the fit ends or fails, so a killed job's count
-    loses at most ``every`` seconds."""
-
-    def __init__(self, path: Path, every: float = 30.0):
-        self.path, self.every = Path(path), float(every)
-        prior = json.loads(self.path.read_text()) if self.path.exists() else {}
-        self.before = float(prior.get("seconds", 0.0))
-        self.invocations = int(prior.get("invocations", 0)) + 1
-
-    @property
-    def this(self) -> float:
-        """Seconds of this invocation."""
-        return time.perf_counter() - self._t0
-
-    def save(self) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seconds": self.before + self.this, "invocations": self.invocations}))
-        os.replace(tmp, self.path)
-
-    def _beat(self) -> None:
-        while not self._stop.wait(self.every):
-            self.save()
-
-    def __enter__(self) -> FitClock:
-        self._t0 = time.perf_counter()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._beat, daemon=True, name="fit-clock")
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.save()
 
 
 def resolve_drivers(ds: Dataset, driver: str) -> list[str]:

@@ -19,6 +19,7 @@ the script checks that.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import statistics
@@ -76,7 +77,8 @@ def measure(keep: bool, periods: int, length: int, data: str | None, history: in
     steps = int(stats["steps"].sum())
     return {"kept": kept, "agent_steps": steps, "rate": steps / wall, "cpu_rate": steps / cpu,
             "user_s": r1.ru_utime - r0.ru_utime, "sys_s": r1.ru_stime - r0.ru_stime,
-            "faults": r1.ru_minflt - r0.ru_minflt, "checksum": float(trainer.learner.params.double().sum())}
+            "faults": r1.ru_minflt - r0.ru_minflt,
+            "checksum": hashlib.sha256(trainer.learner.params.numpy().tobytes()).hexdigest()}
 
 
 def child(keep: bool, periods: int, length: int, data: str | None, history: int, hidden: int) -> dict:

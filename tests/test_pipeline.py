@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -13,7 +12,6 @@ from omegaconf import OmegaConf
 from carfollow.data.source import dataset_from_config
 from carfollow.experiments.adaptivity import run_adaptivity
 from carfollow.models import load_checkpoint
-from carfollow.reproduce import Stages
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR
 
@@ -83,40 +81,6 @@ def test_miniature_pipeline_every_stage(tmp_path):
     assert refit["models"]["idm"]["inter"]["spacing_rmspe"][row] != results["models"]["idm"]["inter"]["spacing_rmspe"][row]
     assert refit["models"]["rnn"]["inter"] == results["models"]["rnn"]["inter"]  # untouched: reused
     assert refit["adaptivity"]["runs"][0]["spacing_rmspe"][0] != results["adaptivity"]["runs"][0]["spacing_rmspe"][0]
-
-
-def test_stage_ledger_adds_up_invocations_and_records_interruptions(tmp_path):
-    ledger = tmp_path / "stages" / "timings.json"
-
-    def interrupted():
-        time.sleep(0.05)
-        raise KeyboardInterrupt
-
-    first = Stages(ledger)
-    first.run("data", time.sleep, 0.02)
-    with pytest.raises(KeyboardInterrupt):
-        first.run("calibrate", interrupted)
-    # killed outright (no handler runs): the heartbeat has recorded the time up to its last beat
-    code = (f"import time; from carfollow.reproduce import Stages; "
-            f"Stages({str(ledger)!r}, every=0.02).run('calibrate', time.sleep, 60)")
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    try:
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            invs = json.loads(ledger.read_text())["invocations"]
-            if len(invs) == 2 and invs[1]["stages"].get("calibrate", 0) >= 0.1:
-                break
-            time.sleep(0.02)
-    finally:
-        proc.kill()
-        proc.wait()
-    last = Stages(ledger)
-    last.run("calibrate", time.sleep, 0.02)
-    summary = last.summary()
-    assert summary["invocations"] == 3 and summary["interrupted"] == ["calibrate", "calibrate"]
-    assert summary["stages"]["calibrate"] >= 0.05 + 0.1 + 0.02 and summary["stages"]["data"] >= 0.02
-    assert summary["stages"]["total"] == pytest.approx(sum(v for k, v in summary["stages"].items() if k != "total"))
-    assert len(json.loads(ledger.read_text())["invocations"]) == 3
 
 
 def test_submitit_local_launcher(tmp_path):

@@ -11,10 +11,13 @@ import pytest
 
 from carfollow.experiments.sweep import run_in_group
 
-# a stand-in for the launcher: it starts a worker that would run for two minutes, then waits
+# a stand-in for the launcher: it starts a worker that would run for two minutes (and, with
+# "stubborn", ignores SIGTERM), then waits; the worker writes its pid once it is set up
+WORKER = ("import os, signal, sys, time\n"
+          "if sys.argv[2] == 'stubborn': signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+          "open(sys.argv[1], 'w').write(str(os.getpid())); time.sleep(120)")
 LAUNCHER = ("import subprocess, sys, time; "
-            "w = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)']); "
-            "open(sys.argv[1], 'w').write(str(w.pid)); time.sleep(120)")
+            f"subprocess.Popen([sys.executable, '-c', {WORKER!r}, sys.argv[1], sys.argv[2]]); time.sleep(120)")
 
 
 def alive(pid: int) -> bool:
@@ -26,7 +29,8 @@ def alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_interrupted_sweep_ends_the_launchers_workers(tmp_path):
+@pytest.mark.parametrize("worker", ["polite", "stubborn"])
+def test_interrupted_sweep_ends_the_launchers_workers(tmp_path, worker):
     pidfile = tmp_path / "worker.pid"
 
     def ctrl_c_once_the_worker_runs():
@@ -36,7 +40,7 @@ def test_interrupted_sweep_ends_the_launchers_workers(tmp_path):
 
     threading.Thread(target=ctrl_c_once_the_worker_runs, daemon=True).start()
     with pytest.raises(KeyboardInterrupt):
-        run_in_group([sys.executable, "-c", LAUNCHER, str(pidfile)], grace=2.0)
+        run_in_group([sys.executable, "-c", LAUNCHER, str(pidfile), worker], grace=1.0)
     worker = int(pidfile.read_text())
     deadline = time.time() + 10
     while alive(worker) and time.time() < deadline:

@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from carfollow.data import Dataset, Period
-from carfollow.train import CONF_DIR, FitClock, resolve_drivers, run
+from carfollow.train import CONF_DIR, resolve_drivers, run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,19 +46,6 @@ def test_compose_and_run_in_tmp_path(tmp_path):
     run(cfg, out)
     assert (out / "metrics.json").stat().st_mtime_ns == stamp
     assert result["invocations"] == 1 and result["fit_seconds_all"] == pytest.approx(result["fit_seconds"])
-
-
-def test_fit_clock_counts_every_invocation_of_an_interrupted_job(tmp_path):
-    path = tmp_path / "fit_time.json"
-    with pytest.raises(KeyboardInterrupt), FitClock(path, every=0.01):
-        time.sleep(0.05)  # the heartbeat rewrites the count meanwhile
-        raise KeyboardInterrupt
-    first = json.loads(path.read_text())
-    assert first["invocations"] == 1 and first["seconds"] >= 0.05
-    with FitClock(path) as clock:
-        time.sleep(0.02)
-    assert clock.invocations == 2 and clock.before == first["seconds"]
-    assert json.loads(path.read_text())["seconds"] >= first["seconds"] + 0.02
 
 
 def test_unknown_key_is_an_error():

@@ -13,6 +13,7 @@ critic is a training device). Target networks start as copies; Adam starts fresh
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import replace
@@ -88,8 +89,11 @@ def split_runs(runs: list[tuple[str, str]], ds: Dataset, workers: int) -> list[l
     return [[runs[i] for i in sorted(g)] for g in groups if g]
 
 
-def _state_path(out: Path, group: int, n_groups: int) -> Path:
-    return out / ("train_state.pt" if n_groups == 1 else f"train_state-{group + 1}of{n_groups}.pt")
+def _state_path(out: Path, runs: list[tuple[str, str]]) -> Path:
+    """A group's saved trainer state, named by the retrainings it holds: a different split (another
+    ``workers``) names other files, and resumes none of these."""
+    key = hashlib.sha1(" ".join(f"{s}>{t}" for s, t in runs).encode()).hexdigest()[:10]
+    return out / f"train_state-{key}.pt"
 
 
 def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, str], sources: str, episodes: int,
@@ -151,15 +155,19 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     sources = fingerprint(sorted(source_files))
     if result_path.exists():
         saved = json.loads(result_path.read_text())
-        if saved.get("sources") == sources:
+        if saved.get("sources") == sources and saved.get("episodes") == cfg.episodes:
             return saved
-        log.info("adaptivity: %s does not record these source models (re-fitted since, or written by an "
-                 "older version); retraining", result_path)
+        log.info("adaptivity: %s records other source models or another episode count (re-fitted since, "
+                 "changed settings, or an older version); training on from the saved states", result_path)
     out.mkdir(parents=True, exist_ok=True)
     groups = split_runs(runs, ds, cfg.workers)
-    jobs = [(g, ds.select(sorted({t for _, t in g})), checkpoints, sources, cfg.episodes, seed,
-             _state_path(out, i, len(groups)), log_dir, threads, progress, len(groups) > 1)
-            for i, g in enumerate(groups)]
+    states = [_state_path(out, g) for g in groups]
+    ignored = sorted(set(out.glob("train_state*.pt")) - set(states))
+    if ignored:
+        log.info("adaptivity: not resuming %s (saved for another split of the retrainings, e.g. another "
+                 "adaptivity.workers)", ", ".join(p.name for p in ignored))
+    jobs = [(g, ds.select(sorted({t for _, t in g})), checkpoints, sources, cfg.episodes, seed, state,
+             log_dir, threads, progress, len(groups) > 1) for g, state in zip(groups, states)]
     if len(groups) == 1:
         parts = [_retrain(*jobs[0])]
     else:

@@ -7,6 +7,7 @@ A stage is one ``python -m carfollow.train -m ...`` call, so whatever launcher t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -92,17 +93,13 @@ def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
     """SIGTERM to ``proc``'s process group, SIGKILL to whatever is left of it after ``grace`` s."""
     try:
         os.killpg(proc.pid, signal.SIGTERM)
-    except ProcessLookupError:
-        return
-    try:
         proc.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
+    except (ProcessLookupError, subprocess.TimeoutExpired):
         pass
-    try:  # the workers too, whether or not the leader is gone
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    proc.wait()
+    finally:  # the workers too, whether or not the leader is gone, even if a second Ctrl-C came
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:

@@ -238,11 +238,13 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
     lines += ["", "## Wall time per stage", ""]
     timings, every = results.get("timings") or {}, results.get("timings_all_invocations")
     if every and every["invocations"] > 1:
-        lines += [f"This output folder was produced by {every['invocations']} invocations (an interrupted run "
-                  "resumed; interrupted during: " + (", ".join(every["interrupted"]) or "none") + "). Stages "
-                  "reused from earlier invocations take little time in later ones; the sum is what the run "
-                  "cost, including any work an interruption lost. Each invocation: `stages/timings.json`.", "",
-                  "| Stage | this invocation, s | all invocations, s |", "|---|---|---|"]
+        cut = every["interrupted"]
+        why = (f"earlier ones were cut short during: {', '.join(cut)}" if cut else
+               "the earlier ones ran to the end, and this one reused their results")
+        lines += [f"This output folder was produced by {every['invocations']} invocations of the pipeline ({why}). "
+                  "Stages reused from earlier invocations take little time in later ones; the sum is what the "
+                  "run cost, including any work an interruption lost. Each invocation: `stages/timings.json`.",
+                  "", "| Stage | this invocation, s | all invocations, s |", "|---|---|---|"]
         for k, v in every["stages"].items():
             lines.append(f"| {k} | {timings.get(k, 0.0):.0f} | {v:.0f} |")
     else:

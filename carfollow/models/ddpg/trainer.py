@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from ...data.dataset import Dataset, Period
+from ...ledger import exclusive
 from ...sim.scoring import score_stacked
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..nets import STATE_SCALE
@@ -417,7 +418,11 @@ class BatchTrainer:
     # --- the protocol ----------------------------------------------------------------------------
     def run(self, resume: bool = True) -> dict[str, Path]:
         """Train until ``episodes`` are done (continuing a saved run when ``resume``); write the
-        per-driver policy checkpoints; return them."""
+        per-driver policy checkpoints; return them. The saved state is locked meanwhile."""
+        with exclusive(self.state_path):
+            return self._run(resume)
+
+    def _run(self, resume: bool) -> dict[str, Path]:
         if resume and self.state_path.exists():
             self.load_state_dict(load_checkpoint(self.state_path)["state"])
             log.info("%s: resuming after episode %d of %d", self.state_path, self.episodes_done, self.cfg.episodes)
