@@ -37,11 +37,13 @@ def keep_freed_memory() -> bool:
     By default glibc serves each block above a moving threshold (128 KiB up to 32 MiB) with a fresh
     ``mmap`` and returns the top of the heap once twice that is free. A batched DDPG update
     allocates and frees a few ``(K, hidden, minibatch)`` activations per step (2 MB for the
-    reaction-time variants' K = 20, 100 hidden units, minibatch 256), so every step paid page
-    faults and the kernel's zeroing of the fresh pages: about 200 faults per agent-step and a
-    third of the process's CPU time spent in the kernel (docs/performance.md). With both
-    thresholds pinned those blocks come back from the heap. The arithmetic is unchanged; the
-    process keeps its peak heap. Returns whether the setting took (False off glibc)."""
+    reaction-time variants' K = 20, 100 hidden units, minibatch 256). Depending on the heap's
+    history those come back as fresh pages on every step: in a fresh benchmark process about 200
+    page faults per agent-step and a third of the CPU time in the kernel zeroing pages
+    (experiments/bench_ddpg_rt.py); in the pipeline's jobs the thresholds had usually moved out
+    of the way already. Pinning both makes the speed independent of that history. The arithmetic
+    is unchanged; the process keeps its peak heap. Returns whether the setting took (False off
+    glibc)."""
     if not sys.platform.startswith("linux"):
         return False
     try:
