@@ -35,7 +35,7 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
-from .ledger import Stages, interrupt_on_signals
+from .ledger import Stages, interrupt_on_signals, write_atomic
 from .models.checkpoint import fingerprint
 from .runtime import prepare_process
 from .train import CONF_DIR
@@ -219,7 +219,7 @@ def _run(cfg: DictConfig, out: Path) -> dict:
     stages.save()
     results["timings"] = stages.seconds
     results["timings_all_invocations"] = stages.summary()
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    write_atomic(out / "results.json", json.dumps(results, indent=2, default=_json_default))
     write_report(results, ds, out, cfg, figures=False)  # again, now with every stage's time
     log.info("report: %s  (TensorBoard: .venv/bin/tensorboard --logdir %s)", out / "REPORT.md", runs)
     return results

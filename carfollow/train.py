@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 
 import hydra
@@ -25,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
-from .ledger import FitClock
+from .ledger import FitClock, write_atomic
 from .models import FitTask, get_kind, load_policy
 from .runtime import prepare_process
 from .sim.scoring import score_policy
@@ -102,9 +101,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         if v:
             log.info("%s %s: validation spacing RMSPE %.3f, speed RMSPE %.3f, collisions %d/%d",
                      model_cfg.name, d, v["spacing_rmspe"], v["speed_rmspe"], v["collisions"], v["periods"])
-    tmp = metrics_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, metrics_path)  # written last: its presence means the job finished
+    write_atomic(metrics_path, json.dumps(result, indent=2))  # written last: its presence means the job finished
     return result
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.dataset import Dataset
+from ..ledger import write_atomic
 from ..models.checkpoint import fingerprint, load_checkpoint
 from ..models.ddpg.config import DDPGConfig
 from ..models.ddpg.networks import mlp_views
@@ -183,5 +184,5 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
               "sources": sources, "workers": len(groups),
               "note": "curves are on the target driver's retraining (calibration) periods; episode 0 is the "
                       "source model before retraining"}
-    result_path.write_text(json.dumps(result, indent=2))
+    write_atomic(result_path, json.dumps(result, indent=2))  # its presence means the stage finished
     return result
