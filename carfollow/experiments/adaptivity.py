@@ -125,7 +125,7 @@ def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, st
     if not state_path.exists():
         _load_source_weights(trainer, runs, checkpoints)
         state_path.parent.mkdir(parents=True, exist_ok=True)
-        sources_path.write_text(sources)
+        write_atomic(sources_path, sources)
     log.info("adaptivity: %d retrainings of %s for %d episodes (%s)", len(runs), model_cfg.name, episodes,
              ", ".join(ids))
     trainer.run(resume=True)
