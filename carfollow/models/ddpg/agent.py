@@ -144,7 +144,8 @@ def _hidden_grad(x: torch.Tensor, dout: torch.Tensor, h: torch.Tensor, W2: torch
     dh[j, n] = W2[j] dout[n] [h[j, n] > 0], so x dh^T = ((x * dout) sign(h)^T) * W2^T: one pass over
     the (K, hidden, N) activations instead of building dh (sign(h) is the indicator, as h >= 0).
     """
-    return torch.bmm(x * dout, torch.sign(h).mT).mul_(W2.mT).flatten(1)
+    # computed as (K, hidden, in + 1) and transposed: bmm is ~1.5x faster for that output layout
+    return torch.bmm(torch.sign(h), (x * dout).mT).mul_(W2).mT.flatten(1)
 
 
 def actor_grads(actor, critic, xa: torch.Tensor, xc: torch.Tensor):
