@@ -43,10 +43,13 @@ bench-ddpg: ## DDPG trainer throughput vs Stable-Baselines3 (needs `make setup-b
 bench-ddpg-rt: ## Reaction-time DDPG update speed, glibc's allocator defaults vs the pipeline's
 	$(PY) experiments/bench_ddpg_rt.py
 
+bench-update: ## One DDPG update, this tree vs BASE (default main): `make bench-update BASE=HEAD~1`
+	$(PY) experiments/bench_update.py --baseline $(or $(BASE),main)
+
 bench-idm: ## Time of one driver's full IDM GA calibration (12 runs)
 	$(PY) experiments/bench_idm.py
 
-bench: bench-ddpg bench-ddpg-rt bench-idm ## All benchmarks
+bench: bench-ddpg bench-ddpg-rt bench-update bench-idm ## All benchmarks
 
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
@@ -55,4 +58,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-idm bench lint clean
+.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean

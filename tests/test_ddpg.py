@@ -244,7 +244,8 @@ def test_td_target_bootstraps_on_truncation_not_on_termination():
     assert (q2.abs() > 1e-4).all()
 
 
-@pytest.mark.parametrize("history,extra", [(1, False), (3, True)])
+# history 10 (the RT variants) takes the wide-input branch of _hidden_grad for both networks
+@pytest.mark.parametrize("history,extra", [(1, False), (3, True), (10, False)])
 def test_hand_written_gradients_match_autograd(history, extra):
     learner, cols = _learner(K=3, history=history, critic_action_history=extra)
     rows = _rows(cols, 3, 32)

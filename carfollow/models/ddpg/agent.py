@@ -133,19 +133,31 @@ def critic_grads(critic, x: torch.Tensor, y: torch.Tensor):
     q = torch.bmm(_row(critic.W2), h).add_(critic.b2)
     diff = q - y
     dq = diff * (2.0 / x.shape[2])
-    grads = (_hidden_grad(x, dq, h, critic.W2), torch.bmm(dq, h.mT).flatten(1), dq.sum(2))
+    g_out = torch.bmm(dq, h.mT).flatten(1)
+    # h is not needed after this: its indicator overwrites it (in place, a pass over the
+    # (K, hidden, N) activations takes about half as long as one into a fresh 2 MB buffer)
+    grads = (_hidden_grad(x, dq, h.sign_(), critic.W2), g_out, dq.sum(2))
     return q, diff, torch.cat(grads, dim=1)
 
 
-def _hidden_grad(x: torch.Tensor, dout: torch.Tensor, h: torch.Tensor, W2: torch.Tensor) -> torch.Tensor:
-    """Gradient w.r.t. ``W1aug = [b1; W1]`` of a one-output net, flattened, from its input ``x``
-    (K, in + 1, N), the output gradient ``dout`` (K, 1, N) and the hidden activations ``h``.
+_WIDE_INPUTS = 12  # inputs (with the bias row) above which _hidden_grad transposes its product
 
-    dh[j, n] = W2[j] dout[n] [h[j, n] > 0], so x dh^T = ((x * dout) sign(h)^T) * W2^T: one pass over
-    the (K, hidden, N) activations instead of building dh (sign(h) is the indicator, as h >= 0).
+
+def _hidden_grad(x: torch.Tensor, dout: torch.Tensor, active: torch.Tensor, W2: torch.Tensor) -> torch.Tensor:
+    """Gradient w.r.t. ``W1aug = [b1; W1]`` of a one-output net, flattened, from its input ``x``
+    (K, in + 1, N), the output gradient ``dout`` (K, 1, N) and the hidden units' ReLU indicator
+    ``active`` = [h > 0] (K, hidden, N; ``sign(h)``, as h >= 0).
+
+    dh[j, n] = W2[j] dout[n] active[j, n], so x dh^T = ((x * dout) active^T) * W2^T: one pass over
+    the (K, hidden, N) activations instead of building dh.
     """
-    # computed as (K, hidden, in + 1) and transposed: bmm is ~1.5x faster for that output layout
-    return torch.bmm(torch.sign(h), (x * dout).mT).mul_(W2).mT.flatten(1)
+    xd = x * dout
+    # bmm's speed depends on the output layout: for wide inputs (the reaction-time variants' 10-state
+    # windows, 31-32 inputs) computing (K, hidden, in + 1) and transposing is ~1.4x faster, for
+    # narrow ones (1 state: 4-5 inputs) 2-3x slower (experiments/bench_update.py, docs/performance.md)
+    if x.shape[1] > _WIDE_INPUTS:
+        return torch.bmm(active, xd.mT).mul_(W2).mT.flatten(1)
+    return torch.bmm(xd, active.mT).mul_(W2.mT).flatten(1)
 
 
 def actor_grads(actor, critic, xa: torch.Tensor, xc: torch.Tensor):
@@ -159,9 +171,10 @@ def actor_grads(actor, critic, xa: torch.Tensor, xc: torch.Tensor):
     # dQ/da = sum_j [h_j > 0] W2_j w_a_j, w_a the action's weights into the critic's hidden layer
     # (sign(h) is that indicator, as h >= 0); the loss is -mean Q
     w = _row(critic.W2.mT * critic.W1aug[:, -1:, :])
-    da = torch.bmm(w, torch.sign(h)).mul_(-1.0 / xa.shape[2])
+    da = torch.bmm(w, h.sign_()).mul_(-1.0 / xa.shape[2])  # h is not needed after this
     du = _tanh_backward(da, a)
-    grads = (_hidden_grad(xa, du, g, actor.W2), torch.bmm(du, g.mT).flatten(1), du.sum(2))
+    g_out = torch.bmm(du, g.mT).flatten(1)
+    grads = (_hidden_grad(xa, du, g.sign_(), actor.W2), g_out, du.sum(2))
     return q_mean, torch.cat(grads, dim=1)
 
 
