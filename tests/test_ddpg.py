@@ -95,6 +95,28 @@ def test_agents_trained_together_equal_agents_trained_alone(data, tmp_path, over
         assert together.choices(k) == alone.choices(0)
 
 
+def test_updates_that_skip_idle_agents_change_nothing(data, tmp_path, monkeypatch):
+    """While some agents idle (finished their episode, or before replay start) the others update
+    as a subset learner (BatchTrainer._compact); that must give exactly the masked full update."""
+    drivers, overrides = ["a", "b", "c"], {"replay_start": 100, "history": 3}
+    subsets = []
+    subset = DDPGLearner.subset
+    monkeypatch.setattr(DDPGLearner, "subset", lambda self, agents: subsets.append(agents.tolist()) or subset(self, agents))
+    compact = trainer(data, drivers, tmp_path / "compact", **overrides)
+    compact.run(resume=False)
+    assert [0, 2] in subsets and len(subsets) >= 3, subsets  # b idles before replay start; all finish apart
+    monkeypatch.setattr(BatchTrainer, "_compact", lambda self, part, m: None)
+    full = trainer(data, drivers, tmp_path / "full", **overrides)
+    full.run(resume=False)
+    for a, b in zip(_tensors(compact.learner.state_dict()), _tensors(full.learner.state_dict())):
+        assert torch.equal(a, b)
+    assert strip_timing(compact.history) == strip_timing(full.history)
+
+
+def _tensors(state):
+    return [t for v in state.values() for t in (_tensors(v) if isinstance(v, dict) else [v])]
+
+
 def test_same_seed_same_run_other_seed_other_run(data, tmp_path):
     runs = []
     for i, seed in enumerate((5, 5, 6)):

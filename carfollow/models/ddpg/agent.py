@@ -249,6 +249,27 @@ class DDPGLearner:
             stats = torch.cat([diff.square().mean(2), q.mean(2), q_pi.view(-1, 1)], dim=1)
             self.stats.addcmul_(stats, self._stats_w)
 
+    def subset(self, agents: torch.Tensor) -> DDPGLearner:
+        """A learner for the agents ``agents`` (indices) alone, with copies of their rows of every
+        table (networks, targets, Adam moments and step counts, running statistics); the batched
+        products then skip the agents that idle. :meth:`absorb` writes the rows back."""
+        a, c = self.actor_opt, self.critic_opt
+        part = DDPGLearner(self.layout, self.columns, self.params.index_select(0, agents), self.gamma, self.tau,
+                           a.lr, c.lr, self.clock.beta1, self.clock.beta2, a.eps, c.weight_decay)
+        part.load_state_dict({key: _rows(val, agents) for key, val in self.state_dict().items()})
+        return part
+
+    def absorb(self, part: DDPGLearner, agents: torch.Tensor) -> None:
+        """Write back the rows of a :meth:`subset` learner for ``agents``."""
+        for mine, theirs in zip(_leaves(self.state_dict()), _leaves(part.state_dict())):
+            mine.index_copy_(0, agents, theirs)
+
+    def copy_actors(self, part: DDPGLearner, agents: torch.Tensor) -> None:
+        """Only the online actors of a :meth:`subset` learner, so that its agents act on their
+        current weights."""
+        cols = self.layout.actor_cols
+        self.params[:, cols].index_copy_(0, agents, part.params[:, cols])
+
     def take_stats(self) -> dict[str, torch.Tensor]:
         """Per-agent means since the last call: critic_loss, q_mean, actor_loss, and the update count."""
         s, updates = self.stats, self.clock.steps - self._steps_at_take
@@ -274,3 +295,16 @@ class DDPGLearner:
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.stats.copy_(state["stats"])
         self._steps_at_take.copy_(state["steps_at_take"])
+
+
+def _rows(state, agents: torch.Tensor):
+    """``state`` (a nested dict of per-agent tables) with only the rows ``agents``."""
+    if isinstance(state, dict):
+        return {key: _rows(val, agents) for key, val in state.items()}
+    return state.index_select(0, agents)
+
+
+def _leaves(state) -> list[torch.Tensor]:
+    if isinstance(state, dict):
+        return [t for val in state.values() for t in _leaves(val)]
+    return [state]

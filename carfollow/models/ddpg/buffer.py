@@ -115,12 +115,15 @@ class ReplayBuffer:
             self.size.add_(step).clamp_(max=self.capacity)
             self._full = bool((self.size == self.capacity).all())
 
-    def sample(self, uniforms: torch.Tensor) -> torch.Tensor:
+    def sample(self, uniforms: torch.Tensor, agents: torch.Tensor | None = None) -> torch.Tensor:
         """Rows drawn uniformly with replacement from each agent's filled part: ``uniforms`` (K, N)
         in [0, 1) (from the agent's own stream) -> transitions (K, N, width). Agents with an empty
-        memory get scratch rows (callers mask them out)."""
-        size = self.size.unsqueeze(1)
-        idx = torch.minimum((uniforms * size).long(), (size - 1).clamp_min(0)).add_(self._offsets)
+        memory get scratch rows (callers mask them out). With ``agents`` (indices), only theirs:
+        ``uniforms[agents]`` -> (len(agents), N, width)."""
+        size, offsets = self.size.unsqueeze(1), self._offsets
+        if agents is not None:
+            uniforms, size, offsets = uniforms.index_select(0, agents), size[agents], offsets[agents]
+        idx = torch.minimum((uniforms * size).long(), (size - 1).clamp_min(0)).add_(offsets)
         return self._flat.index_select(0, idx.view(-1)).view(*idx.shape, self.columns.width)
 
     def clear(self) -> None:

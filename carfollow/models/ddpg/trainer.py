@@ -215,6 +215,7 @@ class BatchTrainer:
         # The masks change only when a period ends or an agent reaches replay_start: recompute
         # them then, not on every step (each recomputation costs a few host syncs).
         m = self._masks()
+        part = self._compact(None, m)
         with torch.no_grad():
             while m.any_act:
                 s, ex = env.state, env.extra
@@ -228,7 +229,12 @@ class BatchTrainer:
                                        st.next_extra), m.act, m.act_long)
                 reward_sum.add_(st.reward * m.act)
                 self.steps.add_(m.act_long)
-                if m.any_learn:
+                if part is not None:
+                    agents, sub, everyone, _ = part
+                    for _ in range(updates):
+                        sub.update(buffer.sample(replay.take(m.learn_long), agents), everyone)
+                    learner.copy_actors(sub, agents)
+                elif m.any_learn:
                     for _ in range(updates):
                         learner.update(buffer.sample(replay.take(m.learn_long)), m.learn)
                 m.recheck -= 1
@@ -236,11 +242,31 @@ class BatchTrainer:
                     collisions.add_(st.terminated)
                     noise.reset(st.period_start)
                     m = self._masks()
+                    part = self._compact(part, m)
                 elif m.recheck <= 0:
                     m = self._masks()
+                    part = self._compact(part, m)
+            self._compact(part, None)
         out = learner.take_stats()
         out.update(reward_sum=reward_sum, steps=self.steps - steps0, collisions=collisions)
         return out
+
+    def _compact(self, part, m: _Masks | None):
+        """The learner for this step on: while only some agents learn (the others have finished
+        the episode, or not reached replay start), a :meth:`DDPGLearner.subset` of the learning
+        agents, so that the batched products skip the idle ones; ``None`` (the whole learner)
+        when all or none learn. ``part`` is the current one, written back when it changes;
+        ``m=None`` writes it back for good. The results are the same either way: every agent's
+        arithmetic is its own (tests/test_ddpg.py)."""
+        learn = None if m is None or not m.any_learn or bool(m.learn.all()) else m.learn
+        if part is not None:
+            if learn is not None and torch.equal(part[3], learn):
+                return part
+            self.learner.absorb(part[1], part[0])
+        if learn is None:
+            return None
+        agents = learn.nonzero().squeeze(1)
+        return agents, self.learner.subset(agents), torch.ones(len(agents), dtype=torch.bool), learn.clone()
 
     # --- bookkeeping -----------------------------------------------------------------------------
     def _rule_scores(self, metrics: dict[str, list[dict]]) -> dict[str, torch.Tensor]:
