@@ -13,7 +13,15 @@ import torch
 from carfollow.data.dataset import Dataset, Period, PeriodBatch
 from carfollow.models import FitTask, load_policy
 from carfollow.models.ddpg import DDPGConfig, fit
-from carfollow.models.ddpg.agent import BatchedAdam, DDPGLearner, actor_grads, critic_grads, polyak_, target_q
+from carfollow.models.ddpg.agent import (
+    BatchedAdam,
+    DDPGLearner,
+    _leaves,
+    actor_grads,
+    critic_grads,
+    polyak_,
+    target_q,
+)
 from carfollow.models.ddpg.buffer import Columns, ReplayBuffer
 from carfollow.models.ddpg.env import ReplayEnv
 from carfollow.models.ddpg.networks import DDPGPolicy, init_table, network_shapes
@@ -108,13 +116,9 @@ def test_updates_that_skip_idle_agents_change_nothing(data, tmp_path, monkeypatc
     monkeypatch.setattr(BatchTrainer, "_compact", lambda self, part, m: None)
     full = trainer(data, drivers, tmp_path / "full", **overrides)
     full.run(resume=False)
-    for a, b in zip(_tensors(compact.learner.state_dict()), _tensors(full.learner.state_dict())):
+    for a, b in zip(_leaves(compact.learner.state_dict()), _leaves(full.learner.state_dict()), strict=True):
         assert torch.equal(a, b)
     assert strip_timing(compact.history) == strip_timing(full.history)
-
-
-def _tensors(state):
-    return [t for v in state.values() for t in (_tensors(v) if isinstance(v, dict) else [v])]
 
 
 def test_same_seed_same_run_other_seed_other_run(data, tmp_path):
