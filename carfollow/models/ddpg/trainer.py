@@ -75,6 +75,16 @@ class _Masks:
 
 
 @dataclass
+class _Subset:
+    """The learning agents' own learner while the other agents idle (:meth:`BatchTrainer._compact`)."""
+
+    learn: torch.Tensor  # (K,) bool: the agents it was made for
+    agents: torch.Tensor  # their indices
+    learner: DDPGLearner  # a DDPGLearner.subset of those rows
+    everyone: torch.Tensor  # (len(agents),) all True: the update mask within it
+
+
+@dataclass
 class AgentData:
     driver: str
     train: list[Period]
@@ -230,10 +240,9 @@ class BatchTrainer:
                 reward_sum.add_(st.reward * m.act)
                 self.steps.add_(m.act_long)
                 if part is not None:
-                    agents, sub, everyone, _ = part
                     for _ in range(updates):
-                        sub.update(buffer.sample(replay.take(m.learn_long), agents), everyone)
-                    learner.copy_actors(sub, agents)
+                        part.learner.update(buffer.sample(replay.take(m.learn_long), part.agents), part.everyone)
+                    learner.copy_actors(part.learner, part.agents)
                 elif m.any_learn:
                     for _ in range(updates):
                         learner.update(buffer.sample(replay.take(m.learn_long)), m.learn)
@@ -251,7 +260,7 @@ class BatchTrainer:
         out.update(reward_sum=reward_sum, steps=self.steps - steps0, collisions=collisions)
         return out
 
-    def _compact(self, part, m: _Masks | None):
+    def _compact(self, part: _Subset | None, m: _Masks | None) -> _Subset | None:
         """The learner for this step on: while only some agents learn (the others have finished
         the episode, or not reached replay start), a :meth:`DDPGLearner.subset` of the learning
         agents, so that the batched products skip the idle ones; ``None`` (the whole learner)
@@ -260,13 +269,13 @@ class BatchTrainer:
         arithmetic is its own (tests/test_ddpg.py)."""
         learn = None if m is None or not m.any_learn or bool(m.learn.all()) else m.learn
         if part is not None:
-            if learn is not None and torch.equal(part[3], learn):
+            if learn is not None and torch.equal(part.learn, learn):
                 return part
-            self.learner.absorb(part[1], part[0])
+            self.learner.absorb(part.learner, part.agents)
         if learn is None:
             return None
         agents = learn.nonzero().squeeze(1)
-        return agents, self.learner.subset(agents), torch.ones(len(agents), dtype=torch.bool), learn.clone()
+        return _Subset(learn.clone(), agents, self.learner.subset(agents), torch.ones(len(agents), dtype=torch.bool))
 
     # --- bookkeeping -----------------------------------------------------------------------------
     def _rule_scores(self, metrics: dict[str, list[dict]]) -> dict[str, torch.Tensor]:
