@@ -6,7 +6,7 @@
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
-and validation RMSPE, MSE and collisions per driver) and ``config.yaml``. A job whose
+and validation RMSPE, MSE and collisions per driver; ``slurm_job_id`` under SLURM) and ``config.yaml``. A job whose
 ``metrics.json`` exists is skipped unless ``force=true``; an interrupted one resumes from its
 checkpoints.
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import hydra
@@ -56,6 +57,14 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
     return scores
 
 
+def slurm_job_id(env=os.environ) -> str | None:
+    """The SLURM job this process runs in, as ``sacct`` names it (``<array job>_<task>`` for an
+    array task, as the submitit launcher submits sweeps), or None outside SLURM."""
+    if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
+        return f"{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
+    return env.get("SLURM_JOB_ID")
+
+
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The job, callable without Hydra's launcher (tests compose a config and call this)."""
     prepare_process(cfg.threads)
@@ -95,6 +104,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
         "checkpoints": {d: str(p) for d, p in checkpoints.items()},
         "drivers": scores,
+        "slurm_job_id": slurm_job_id(),  # the job that finished it (None when not run by SLURM)
     }
     for d, s in scores.items():
         v = s["validation"]
