@@ -51,6 +51,12 @@ bench-idm: ## Time of one driver's full IDM GA calibration (12 runs)
 
 bench: bench-ddpg bench-ddpg-rt bench-update bench-idm ## All benchmarks
 
+slurm-up: ## Start a one-node SLURM cluster here (root, Debian 12; installs slurm-wlm, munge, MariaDB)
+	tools/slurm-cluster.sh start
+
+slurm-down: ## Stop the one-node SLURM cluster of `make slurm-up`
+	tools/slurm-cluster.sh stop
+
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
 
@@ -58,4 +64,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean
+.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench slurm-up slurm-down lint clean

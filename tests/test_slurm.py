@@ -1,0 +1,161 @@
+"""The calibration sweeps on a real SLURM scheduler: `python -m carfollow.reproduce launcher=slurm`.
+
+Needs a cluster (`tools/slurm-cluster.sh start`, as .ci/run does; `make slurm-up`); every test here
+skips, saying why, when `sinfo` finds none. The profile is the tiny one cut to two models (DDPGvRT, all
+drivers in one job, and the IDM, one job per driver: both kinds of sweep) without the adaptivity
+stage, which runs in the pipeline's own process: five SLURM jobs in two sbatch arrays.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from carfollow.reproduce import run as reproduce
+from carfollow.train import CONF_DIR
+
+pytestmark = [pytest.mark.slurm, pytest.mark.slow]
+
+PROFILE = ["experiment=tiny", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0",
+           "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
+# the README's recipe, on the partition and account tools/slurm-cluster.sh makes
+SLURM = ["launcher=slurm", "launcher_args=['hydra.launcher.partition=cpu','hydra.launcher.account=carfollow',"
+         "'hydra.launcher.mem_gb=2','hydra.launcher.timeout_min=20']"]
+DRIVERS = 4
+DDPG_JOB = Path("runs/synthetic/ddpg_vrt/driver-all/seed-0")
+
+
+def slurm_down() -> str | None:
+    """Why no job can be submitted here, or None."""
+    for tool in ("sinfo", "sbatch", "sacct", "scancel"):
+        if not shutil.which(tool):
+            return f"no {tool} on PATH (start a cluster: tools/slurm-cluster.sh start)"
+    try:  # sinfo retries for ~20 s when no slurmctld answers
+        out = subprocess.run(["sinfo", "-h", "-o", "%t"], capture_output=True, text=True, timeout=8)
+    except subprocess.TimeoutExpired:
+        return "sinfo: no answer from slurmctld in 8 s (tools/slurm-cluster.sh start)"
+    states = out.stdout.split()
+    if out.returncode or not any(s.rstrip("*") in ("idle", "mix", "alloc") for s in states):
+        return f"sinfo: no node up ({(out.stderr or ' '.join(states) or 'no nodes').strip()[:200]})"
+    acct = subprocess.run(["sacct", "-n", "-X", "-S", "now-1minutes"], capture_output=True, text=True, timeout=20)
+    if acct.returncode:  # submitit could not tell a cancelled job from a running one
+        return f"sacct: accounting is off ({acct.stderr.strip()[:200]}); tools/slurm-cluster.sh starts it"
+    return None
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cluster():
+    reason = slurm_down()
+    if reason:
+        pytest.skip(f"SLURM is not up: {reason}")
+
+
+def command(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "carfollow.reproduce", *PROFILE, *SLURM, *extra, f"hydra.run.dir={out}"]
+
+
+def run_env() -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def numbers(results: dict, models=None) -> dict:
+    """What the report states, without timings, versions or paths."""
+    drop = {"fit_seconds", "checkpoints"}
+    return {"table1": results["table1"], "styles": results["styles"],
+            "models": {m: {k: v for k, v in r.items() if k not in drop}
+                       for m, r in results["models"].items() if models is None or m in models}}
+
+
+def sacct(job_ids) -> dict[str, str]:
+    out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", ",".join(job_ids)],
+                         capture_output=True, text=True, check=True, timeout=30).stdout
+    return dict(line.split("|", 1) for line in out.splitlines() if line)
+
+
+def job_log(out: Path, job_id: str) -> str:
+    """submitit's log of a job: ``<sweep dir>/.submitit/<job id>/<job id>_0_log.out``."""
+    return (out / "runs" / ".submitit" / job_id / f"{job_id}_0_log.out").read_text()
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="reproduce", overrides=[*PROFILE, "launcher=local", f"paths.root={out}"])
+    reproduce(cfg, out)
+    return json.loads((out / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def slurm_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("slurm") / "report"
+    proc = subprocess.run(command(out), cwd=out.parent, env=run_env(), capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "Bypassing sacct error" not in proc.stdout + proc.stderr  # submitit's polls were answered
+    return out
+
+
+def test_every_calibration_job_ran_as_a_slurm_job(slurm_out):
+    metrics = {p.parent.relative_to(slurm_out): json.loads(p.read_text())
+               for p in (slurm_out / "runs").rglob("metrics.json")}
+    assert len(metrics) == 1 + DRIVERS, sorted(metrics)
+    ids = {folder: m["slurm_job_id"] for folder, m in metrics.items()}
+    assert all(ids.values()) and len(set(ids.values())) == len(ids), ids
+    # one sbatch array per sweep: DDPGvRT (one task), then the IDM (a task per driver)
+    arrays = {i.split("_")[0] for i in ids.values()}
+    assert len(arrays) == 2 and ids[DDPG_JOB].endswith("_0"), ids
+    assert sorted(i.split("_")[1] for f, i in ids.items() if f.parts[2] == "idm") == [str(t) for t in range(DRIVERS)]
+    states = sacct(ids.values())
+    assert states == {i: "COMPLETED" for i in ids.values()}, states
+    for folder, job_id in ids.items():  # each job's submitit log is that job's training log
+        log = job_log(slurm_out, job_id)
+        assert f"job_id={job_id}," in log and "Job completed successfully" in log, (folder, log[-2000:])
+        assert metrics[folder]["model"] in log
+
+
+def test_report_numbers_equal_the_local_launchers(slurm_out, local_results):
+    results = json.loads((slurm_out / "results.json").read_text())
+    assert results["config"]["launcher"] == "slurm" and local_results["config"]["launcher"] == "local"
+    assert set(results["models"]) == {"ddpg_vrt", "idm"}
+    assert numbers(results) == numbers(local_results)
+    assert (slurm_out / "REPORT.md").exists()
+
+
+def test_a_cancelled_job_resumes_when_the_command_is_rerun(tmp_path, slurm_out):
+    """scancel the DDPGvRT job once its first episode is saved: the command fails; the same
+    command again resumes that job from its saved episode, and the report is the uncancelled one's."""
+    out = tmp_path / "report"
+    cmd = command(out, "models=[ddpg_vrt]", "figure8_models=[ddpg_vrt]")
+    state, metrics = out / DDPG_JOB / "train_state" / "batch-0.pt", out / DDPG_JOB / "metrics.json"
+    with open(tmp_path / "first.log", "w") as log:
+        first = subprocess.Popen(cmd, cwd=tmp_path, env=run_env(), stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 600
+            while not state.exists() and first.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert state.exists(), f"no saved episode within 600 s: {(tmp_path / 'first.log').read_text()[-3000:]}"
+            assert not metrics.exists(), "the job finished before it could be cancelled"
+            job_id = next(p.name for p in (out / "runs" / ".submitit").iterdir() if "_" in p.name)
+            subprocess.run(["scancel", job_id.split("_")[0]], check=True, timeout=30)
+            rc = first.wait(timeout=300)  # submitit sees CANCELLED in sacct and the sweep fails
+        finally:
+            if first.poll() is None:
+                first.kill()
+    assert rc != 0 and not metrics.exists()
+    assert sacct([job_id])[job_id].startswith("CANCELLED")
+
+    again = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    m = json.loads(metrics.read_text())
+    assert m["invocations"] == 2 and m["slurm_job_id"] != job_id
+    assert sacct([m["slurm_job_id"]]) == {m["slurm_job_id"]: "COMPLETED"}
+    assert "resuming after episode 1 of 2" in job_log(out, m["slurm_job_id"])
+    resumed = json.loads((out / "results.json").read_text())
+    uncancelled = json.loads((slurm_out / "results.json").read_text())
+    assert numbers(resumed) == numbers(uncancelled, models={"ddpg_vrt"})
