@@ -57,9 +57,12 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
     return scores
 
 
-def slurm_job_id(env=os.environ) -> str | None:
+def slurm_job_id(env=None) -> str | None:
     """The SLURM job this process runs in, as ``sacct`` names it (``<array job>_<task>`` for an
-    array task, as the submitit launcher submits sweeps), or None outside SLURM."""
+    array task, as the submitit launcher submits sweeps of several jobs), or None outside SLURM."""
+    # read when called: under ``python -m carfollow.train`` this module is __main__, which
+    # submitit pickles by value, a default argument with it (the submitting shell's environment)
+    env = os.environ if env is None else env
     if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
         return f"{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
     return env.get("SLURM_JOB_ID")

@@ -18,9 +18,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from carfollow.reproduce import run as reproduce
-from carfollow.train import CONF_DIR
-
-pytestmark = [pytest.mark.slurm, pytest.mark.slow]
+from carfollow.train import CONF_DIR, slurm_job_id
 
 PROFILE = ["experiment=tiny", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0",
            "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
@@ -49,11 +47,17 @@ def slurm_down() -> str | None:
     return None
 
 
-@pytest.fixture(scope="module", autouse=True)
+@pytest.fixture(scope="module")
 def cluster():
     reason = slurm_down()
     if reason:
         pytest.skip(f"SLURM is not up: {reason}")
+
+
+def test_slurm_job_id_names_the_job_as_sacct_does():
+    assert slurm_job_id({}) is None
+    assert slurm_job_id({"SLURM_JOB_ID": "18"}) == "18"
+    assert slurm_job_id({"SLURM_JOB_ID": "23", "SLURM_ARRAY_JOB_ID": "19", "SLURM_ARRAY_TASK_ID": "3"}) == "19_3"
 
 
 def command(out: Path, *extra: str) -> list[str]:
@@ -93,7 +97,7 @@ def local_results(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def slurm_out(tmp_path_factory):
+def slurm_out(cluster, tmp_path_factory):
     out = tmp_path_factory.mktemp("slurm") / "report"
     proc = subprocess.run(command(out), cwd=out.parent, env=run_env(), capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -101,16 +105,18 @@ def slurm_out(tmp_path_factory):
     return out
 
 
+@pytest.mark.slurm  # every test with it needs the fixture cluster (through slurm_out)
 def test_every_calibration_job_ran_as_a_slurm_job(slurm_out):
     metrics = {p.parent.relative_to(slurm_out): json.loads(p.read_text())
                for p in (slurm_out / "runs").rglob("metrics.json")}
     assert len(metrics) == 1 + DRIVERS, sorted(metrics)
     ids = {folder: m["slurm_job_id"] for folder, m in metrics.items()}
     assert all(ids.values()) and len(set(ids.values())) == len(ids), ids
-    # one sbatch array per sweep: DDPGvRT (one task), then the IDM (a task per driver)
-    arrays = {i.split("_")[0] for i in ids.values()}
-    assert len(arrays) == 2 and ids[DDPG_JOB].endswith("_0"), ids
-    assert sorted(i.split("_")[1] for f, i in ids.items() if f.parts[2] == "idm") == [str(t) for t in range(DRIVERS)]
+    # one sbatch per sweep: DDPGvRT (a single job: submitit submits no array of one), then the
+    # IDM as an array with a task per driver
+    idm = [i.split("_") for f, i in ids.items() if f.parts[2] == "idm"]
+    assert "_" not in ids[DDPG_JOB] and len({a for a, _ in idm}) == 1, ids
+    assert sorted(t for _, t in idm) == [str(t) for t in range(DRIVERS)], ids
     states = sacct(ids.values())
     assert states == {i: "COMPLETED" for i in ids.values()}, states
     for folder, job_id in ids.items():  # each job's submitit log is that job's training log
@@ -119,6 +125,7 @@ def test_every_calibration_job_ran_as_a_slurm_job(slurm_out):
         assert metrics[folder]["model"] in log
 
 
+@pytest.mark.slurm
 def test_report_numbers_equal_the_local_launchers(slurm_out, local_results):
     results = json.loads((slurm_out / "results.json").read_text())
     assert results["config"]["launcher"] == "slurm" and local_results["config"]["launcher"] == "local"
@@ -127,6 +134,7 @@ def test_report_numbers_equal_the_local_launchers(slurm_out, local_results):
     assert (slurm_out / "REPORT.md").exists()
 
 
+@pytest.mark.slurm
 def test_a_cancelled_job_resumes_when_the_command_is_rerun(tmp_path, slurm_out):
     """scancel the DDPGvRT job once its first episode is saved: the command fails; the same
     command again resumes that job from its saved episode, and the report is the uncancelled one's."""
@@ -141,8 +149,8 @@ def test_a_cancelled_job_resumes_when_the_command_is_rerun(tmp_path, slurm_out):
                 time.sleep(0.2)
             assert state.exists(), f"no saved episode within 600 s: {(tmp_path / 'first.log').read_text()[-3000:]}"
             assert not metrics.exists(), "the job finished before it could be cancelled"
-            job_id = next(p.name for p in (out / "runs" / ".submitit").iterdir() if "_" in p.name)
-            subprocess.run(["scancel", job_id.split("_")[0]], check=True, timeout=30)
+            job_id = next((out / "runs" / ".submitit").iterdir()).name
+            subprocess.run(["scancel", job_id], check=True, timeout=30)
             rc = first.wait(timeout=300)  # submitit sees CANCELLED in sacct and the sweep fails
         finally:
             if first.poll() is None:
