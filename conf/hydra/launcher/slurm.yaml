@@ -3,11 +3,12 @@
 defaults:
   - submitit_slurm
 timeout_min: 240
-cpus_per_task: 1
+# one core per torch thread of the job (`threads=`, which the pipeline passes on to every job)
+cpus_per_task: ${threads}
 mem_gb: 4
 tasks_per_node: 1
 nodes: 1
 array_parallelism: 64
 partition: null
 setup:
-  - export OMP_NUM_THREADS=1
+  - export OMP_NUM_THREADS=${threads}
