@@ -87,6 +87,12 @@ def job_log(out: Path, job_id: str) -> str:
     return (out / "runs" / ".submitit" / job_id / f"{job_id}_0_log.out").read_text()
 
 
+def submitted(out: Path) -> list[str]:
+    """The SLURM jobs a run submitted: submitit's folders ``runs/.submitit/<job id>``."""
+    folder = out / "runs" / ".submitit"
+    return sorted((p.name for p in folder.iterdir() if p.name.isdigit()), key=int) if folder.exists() else []
+
+
 @pytest.fixture(scope="module")
 def local_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("local")
@@ -149,19 +155,21 @@ def test_a_cancelled_job_resumes_when_the_command_is_rerun(tmp_path, slurm_out):
                 time.sleep(0.2)
             assert state.exists(), f"no saved episode within 600 s: {(tmp_path / 'first.log').read_text()[-3000:]}"
             assert not metrics.exists(), "the job finished before it could be cancelled"
-            job_id = next((out / "runs" / ".submitit").iterdir()).name
+            (job_id,) = submitted(out)
             subprocess.run(["scancel", job_id], check=True, timeout=30)
             rc = first.wait(timeout=300)  # submitit sees CANCELLED in sacct and the sweep fails
         finally:
             if first.poll() is None:
                 first.kill()
+            if submitted(out):  # no job of a failed test left running
+                subprocess.run(["scancel", *submitted(out)], timeout=30)
     assert rc != 0 and not metrics.exists()
     assert sacct([job_id])[job_id].startswith("CANCELLED")
 
     again = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     m = json.loads(metrics.read_text())
-    assert m["invocations"] == 2 and m["slurm_job_id"] != job_id
+    assert m["invocations"] == 2 and submitted(out) == [job_id, m["slurm_job_id"]]
     assert sacct([m["slurm_job_id"]]) == {m["slurm_job_id"]: "COMPLETED"}
     assert "resuming after episode 1 of 2" in job_log(out, m["slurm_job_id"])
     resumed = json.loads((out / "results.json").read_text())
