@@ -3,7 +3,11 @@
 Needs a cluster (`tools/slurm-cluster.sh start`, as .ci/run does; `make slurm-up`); every test here
 skips, saying why, when `sinfo` finds none. The profile is the tiny one cut to two models (DDPGvRT, all
 drivers in one job, and the IDM, one job per driver: both kinds of sweep) without the adaptivity
-stage, which runs in the pipeline's own process: five SLURM jobs in two sbatch arrays.
+stage, which runs in the pipeline's own process: five SLURM jobs, two sbatch calls.
+
+One SLURM run serves every test (the machine has two cores): its DDPGvRT job is cancelled with
+`scancel` once its first episode is saved, which fails the command, and the same command is run
+again. The uncancelled run it is held against is the local launcher's, for the same seed.
 """
 
 import json
@@ -60,20 +64,20 @@ def test_slurm_job_id_names_the_job_as_sacct_does():
     assert slurm_job_id({"SLURM_JOB_ID": "23", "SLURM_ARRAY_JOB_ID": "19", "SLURM_ARRAY_TASK_ID": "3"}) == "19_3"
 
 
-def command(out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "carfollow.reproduce", *PROFILE, *SLURM, *extra, f"hydra.run.dir={out}"]
+def command(out: Path) -> list[str]:
+    return [sys.executable, "-m", "carfollow.reproduce", *PROFILE, *SLURM, f"hydra.run.dir={out}"]
 
 
 def run_env() -> dict:
     return {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def numbers(results: dict, models=None) -> dict:
+def numbers(results: dict) -> dict:
     """What the report states, without timings, versions or paths."""
     drop = {"fit_seconds", "checkpoints"}
     return {"table1": results["table1"], "styles": results["styles"],
             "models": {m: {k: v for k, v in r.items() if k not in drop}
-                       for m, r in results["models"].items() if models is None or m in models}}
+                       for m, r in results["models"].items()}}
 
 
 def sacct(job_ids) -> dict[str, str]:
@@ -103,18 +107,38 @@ def local_results(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def slurm_out(cluster, tmp_path_factory):
-    out = tmp_path_factory.mktemp("slurm") / "report"
-    proc = subprocess.run(command(out), cwd=out.parent, env=run_env(), capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "Bypassing sacct error" not in proc.stdout + proc.stderr  # submitit's polls were answered
-    return out
+def slurm_run(cluster, tmp_path_factory) -> dict:
+    """The reproduce command on SLURM, its DDPGvRT job cancelled mid-run, then the same command again."""
+    root = tmp_path_factory.mktemp("slurm")
+    out = root / "report"
+    state, metrics = out / DDPG_JOB / "train_state" / "batch-0.pt", out / DDPG_JOB / "metrics.json"
+    with open(root / "first.log", "w") as log:
+        first = subprocess.Popen(command(out), cwd=root, env=run_env(), stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + 600
+            while not state.exists() and first.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert state.exists(), f"no saved episode within 600 s: {(root / 'first.log').read_text()[-3000:]}"
+            assert not metrics.exists(), "the DDPGvRT job finished before it could be cancelled"
+            (cancelled,) = submitted(out)
+            subprocess.run(["scancel", cancelled], check=True, timeout=30)
+            first_rc = first.wait(timeout=300)  # submitit reads CANCELLED from sacct: the sweep fails
+        finally:
+            if first.poll() is None:
+                first.kill()
+            if submitted(out):  # no job of a failed run left running
+                subprocess.run(["scancel", *submitted(out)], timeout=30)
+    first_log = (root / "first.log").read_text()
+    again = subprocess.run(command(out), cwd=root, env=run_env(), capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    return {"out": out, "cancelled": cancelled, "first_rc": first_rc, "first_log": first_log,
+            "log": again.stdout + again.stderr}
 
 
-@pytest.mark.slurm  # every test with it needs the fixture cluster (through slurm_out)
-def test_every_calibration_job_ran_as_a_slurm_job(slurm_out):
-    metrics = {p.parent.relative_to(slurm_out): json.loads(p.read_text())
-               for p in (slurm_out / "runs").rglob("metrics.json")}
+@pytest.mark.slurm  # every test with it needs the fixture cluster (through slurm_run)
+def test_every_calibration_job_ran_as_a_slurm_job(slurm_run):
+    out = slurm_run["out"]
+    metrics = {p.parent.relative_to(out): json.loads(p.read_text()) for p in (out / "runs").rglob("metrics.json")}
     assert len(metrics) == 1 + DRIVERS, sorted(metrics)
     ids = {folder: m["slurm_job_id"] for folder, m in metrics.items()}
     assert all(ids.values()) and len(set(ids.values())) == len(ids), ids
@@ -123,55 +147,34 @@ def test_every_calibration_job_ran_as_a_slurm_job(slurm_out):
     idm = [i.split("_") for f, i in ids.items() if f.parts[2] == "idm"]
     assert "_" not in ids[DDPG_JOB] and len({a for a, _ in idm}) == 1, ids
     assert sorted(t for _, t in idm) == [str(t) for t in range(DRIVERS)], ids
+    assert submitted(out) == [slurm_run["cancelled"], ids[DDPG_JOB], idm[0][0]]
     states = sacct(ids.values())
     assert states == {i: "COMPLETED" for i in ids.values()}, states
     for folder, job_id in ids.items():  # each job's submitit log is that job's training log
-        log = job_log(slurm_out, job_id)
+        log = job_log(out, job_id)
         assert f"job_id={job_id}," in log and "Job completed successfully" in log, (folder, log[-2000:])
         assert metrics[folder]["model"] in log
+    for log in (slurm_run["first_log"], slurm_run["log"]):
+        assert "Bypassing sacct error" not in log  # submitit's polls were answered
 
 
 @pytest.mark.slurm
-def test_report_numbers_equal_the_local_launchers(slurm_out, local_results):
-    results = json.loads((slurm_out / "results.json").read_text())
+def test_report_numbers_equal_the_local_launchers(slurm_run, local_results):
+    results = json.loads((slurm_run["out"] / "results.json").read_text())
     assert results["config"]["launcher"] == "slurm" and local_results["config"]["launcher"] == "local"
     assert set(results["models"]) == {"ddpg_vrt", "idm"}
     assert numbers(results) == numbers(local_results)
-    assert (slurm_out / "REPORT.md").exists()
+    assert (slurm_run["out"] / "REPORT.md").exists()
 
 
 @pytest.mark.slurm
-def test_a_cancelled_job_resumes_when_the_command_is_rerun(tmp_path, slurm_out):
-    """scancel the DDPGvRT job once its first episode is saved: the command fails; the same
-    command again resumes that job from its saved episode, and the report is the uncancelled one's."""
-    out = tmp_path / "report"
-    cmd = command(out, "models=[ddpg_vrt]", "figure8_models=[ddpg_vrt]")
-    state, metrics = out / DDPG_JOB / "train_state" / "batch-0.pt", out / DDPG_JOB / "metrics.json"
-    with open(tmp_path / "first.log", "w") as log:
-        first = subprocess.Popen(cmd, cwd=tmp_path, env=run_env(), stdout=log, stderr=subprocess.STDOUT)
-        try:
-            deadline = time.monotonic() + 600
-            while not state.exists() and first.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.2)
-            assert state.exists(), f"no saved episode within 600 s: {(tmp_path / 'first.log').read_text()[-3000:]}"
-            assert not metrics.exists(), "the job finished before it could be cancelled"
-            (job_id,) = submitted(out)
-            subprocess.run(["scancel", job_id], check=True, timeout=30)
-            rc = first.wait(timeout=300)  # submitit sees CANCELLED in sacct and the sweep fails
-        finally:
-            if first.poll() is None:
-                first.kill()
-            if submitted(out):  # no job of a failed test left running
-                subprocess.run(["scancel", *submitted(out)], timeout=30)
-    assert rc != 0 and not metrics.exists()
-    assert sacct([job_id])[job_id].startswith("CANCELLED")
-
-    again = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=900)
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    m = json.loads(metrics.read_text())
-    assert m["invocations"] == 2 and submitted(out) == [job_id, m["slurm_job_id"]]
-    assert sacct([m["slurm_job_id"]]) == {m["slurm_job_id"]: "COMPLETED"}
+def test_a_cancelled_job_resumes_when_the_command_is_rerun(slurm_run):
+    """The cancelled DDPGvRT job failed the first command; the rerun resumed it from its saved
+    episode (the report's numbers equal the local launcher's: the test above)."""
+    out, cancelled = slurm_run["out"], slurm_run["cancelled"]
+    assert slurm_run["first_rc"] != 0
+    assert sacct([cancelled])[cancelled].startswith("CANCELLED")
+    m = json.loads((out / DDPG_JOB / "metrics.json").read_text())
+    assert m["invocations"] == 2 and m["slurm_job_id"] != cancelled
     assert "resuming after episode 1 of 2" in job_log(out, m["slurm_job_id"])
-    resumed = json.loads((out / "results.json").read_text())
-    uncancelled = json.loads((slurm_out / "results.json").read_text())
-    assert numbers(resumed) == numbers(uncancelled, models={"ddpg_vrt"})
+    assert "resuming" not in job_log(out, cancelled)
