@@ -1,0 +1,112 @@
+"""SUMO's own IDM on a ring road: the reference the traffic benchmark times the package against.
+
+``n`` vehicles on a one-lane circle of ``length_m`` (:func:`~carfollow.sumo.network.ring_road`),
+vehicle 0 in front, vehicle i right behind vehicle i-1 and vehicle 0 following vehicle n-1 (the
+package's ring order). Their routes repeat the circle's two edges often enough for the duration
+at SUMO's speed cap, so they circulate for the whole run; teleporting of stuck vehicles is off.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..models.idm import PARAM_NAMES
+from .network import RING_EDGES, ring_road
+from .session import simulation
+from .vtypes import LENGTH, SPEED_CAP, params_dict, write_vtypes
+
+#: Optional keys of ``params`` beside the IDM parameters (:data:`~carfollow.models.idm.PARAM_NAMES`).
+OPTIONS = {
+    "length": "vehicle length, m (default 5)",
+    "initial_speed": "every vehicle's speed at t = 0, m/s (default the IDM equilibrium speed of the uniform gap)",
+    "perturbation": "vehicle 0 starts this many metres behind its uniform place (default 0)",
+    "max_deceleration": "braking bound, m/s^2 (SUMO's emergencyDecel; default 9, the package's guard)",
+}
+
+
+def equilibrium_speed(params: dict, gap: float) -> float:
+    """The IDM's steady speed at net gap ``gap``: the root of Eq. 1 with dv = 0 (0 if gap <= s0)."""
+    from scipy.optimize import brentq
+
+    p = params_dict(params)
+    if gap <= p["s0"]:
+        return 0.0
+    f = lambda v: 1.0 - (v / p["v0"]) ** p["beta"] - ((p["s0"] + v * p["T"]) / gap) ** 2
+    return float(brentq(f, 0.0, p["v0"], xtol=1e-12))
+
+
+def sumo_ring_idm(n_vehicles: int, length_m: float, duration_s: float, dt: float, params: dict) -> dict:
+    """Run SUMO's IDM (ballistic update, one IDM step per step) on a ring; trajectories and timing.
+
+    ``params``: the package's IDM parameters by name (v0, T, a_max, b_comf, beta, s0) and any of
+    :data:`OPTIONS`. Returns ``seconds`` (wall time of the whole stepping loop, reads included),
+    ``step_seconds`` (of ``simulationStep`` alone), ``vehicle_steps`` (n x steps), ``speed``,
+    ``position`` (unwrapped arc position, m: vehicle i starts at ``-i length_m / n``; modulo
+    ``length_m`` it is the place on the circle) and ``gap``
+    (net gap to the vehicle ahead), each ``(steps + 1, n)`` from t = 0, and ``time`` ``(steps + 1,)``.
+    """
+    unknown = set(params) - set(PARAM_NAMES) - set(OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown ring parameter(s) {sorted(unknown)}: use {PARAM_NAMES} and {sorted(OPTIONS)}")
+    idm = params_dict({k: params[k] for k in PARAM_NAMES if k in params})
+    n = int(n_vehicles)
+    length = float(params.get("length", LENGTH))
+    spacing = length_m / max(n, 1)
+    if n < 1 or spacing <= length:
+        raise ValueError(f"{n} vehicles of {length} m do not fit on a {length_m} m ring")
+    steps = int(round(duration_s / dt))
+    if steps < 1:
+        raise ValueError(f"duration {duration_s} s is shorter than one step of {dt} s")
+    v_init = float(params.get("initial_speed", equilibrium_speed(idm, spacing - length)))
+    shift = float(params.get("perturbation", 0.0))
+    start = np.array([-i * spacing - (shift if i == 0 else 0.0) for i in range(n)])  # unwrapped
+    repeats = math.ceil(duration_s * SPEED_CAP / length_m) + 2
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        net = ring_road(folder, length_m)
+        types = write_vtypes(folder / "vtypes.xml", {"idm": idm}, dt, float(params.get("max_deceleration", 9.0)),
+                             length=length)
+        half = length_m / 2
+        lines = ["<routes>",
+                 f'  <route id="from0" edges="{RING_EDGES[0]} {RING_EDGES[1]}" repeat="{repeats}"/>',
+                 f'  <route id="from1" edges="{RING_EDGES[1]} {RING_EDGES[0]}" repeat="{repeats}"/>']
+        for i, x in enumerate(start % length_m):
+            on1 = x >= half
+            lines.append(f'  <vehicle id="v{i}" type="idm" route="{"from1" if on1 else "from0"}" depart="0" '
+                         f'departPos="{float(x - half if on1 else x)!r}" departSpeed="{v_init!r}" '
+                         'insertionChecks="none"/>')
+        lines.append("</routes>")
+        routes = folder / "ring.rou.xml"
+        routes.write_text("\n".join(lines) + "\n")
+        ids = [f"v{i}" for i in range(n)]
+        speed = np.empty((steps + 1, n))
+        distance = np.empty((steps + 1, n))
+        with simulation(net, routes, [types], dt, extra=["--time-to-teleport", "-1", "--no-warnings", "true"]) as ls:
+            ls.simulationStep()  # insertion: the state at t = 0
+            present = set(ls.vehicle.getIDList())
+            if present != set(ids):
+                raise RuntimeError(f"SUMO inserted {len(present)} of {n} ring vehicles")
+            get_speed, get_distance, step = ls.vehicle.getSpeed, ls.vehicle.getDistance, ls.simulationStep
+            in_step = 0.0
+            t0 = time.perf_counter()
+            for k in range(steps + 1):
+                for i, v in enumerate(ids):
+                    speed[k, i] = get_speed(v)
+                    distance[k, i] = get_distance(v)
+                if k < steps:
+                    s = time.perf_counter()
+                    step()
+                    in_step += time.perf_counter() - s
+            seconds = time.perf_counter() - t0
+    # getDistance is SUMO's odometer, counted from the insertion
+    position = start[None, :] + (distance - distance[0])
+    ahead = np.roll(position, 1, axis=1)  # vehicle i follows vehicle i-1; vehicle 0 follows n-1
+    ahead[:, 0] += length_m
+    return {"seconds": seconds, "step_seconds": in_step, "vehicle_steps": n * steps, "speed": speed,
+            "position": position, "gap": ahead - position - length, "time": np.arange(steps + 1) * dt,
+            "initial_speed": v_init, "length": length}
