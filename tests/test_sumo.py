@@ -69,6 +69,29 @@ def test_archetype_is_the_median_of_its_drivers(tmp_path):
     assert checkpoint_params(ckpt) == {"params": AGGRESSIVE, "max_deceleration": 9.0}
 
 
+def test_cli_exports_drivers_and_styles(tmp_path, capsys):
+    import json
+
+    from carfollow.sumo.__main__ import main
+
+    paths = []
+    for name, params in (("7", AGGRESSIVE), ("9", CONSERVATIVE), ("12", {**CONSERVATIVE, "T": 2.2})):
+        paths.append(save_checkpoint(tmp_path / f"{name}.pt", "idm", {
+            "params": torch.tensor([[params[k] for k in PARAM_NAMES]], dtype=torch.float64),
+            "min_spacing": 0.1, "max_deceleration": 9.0}))
+    (tmp_path / "results.json").write_text(json.dumps({"styles": {"7": "aggressive", "9": "conservative",
+                                                                  "12": "conservative"}}))
+    assert main(["vtypes", *map(str, paths), "--out", str(tmp_path / "t.xml"),
+                 "--styles", str(tmp_path / "results.json")]) == 0
+    assert "--step-method.ballistic true" in capsys.readouterr().out
+    types = {t.get("id"): t.attrib for t in ET.parse(tmp_path / "t.xml").getroot().iter("vType")}
+    assert set(types) == {"driver-7", "driver-9", "driver-12", "style-aggressive", "style-conservative"}
+    assert float(types["style-conservative"]["tau"]) == (1.8 + 2.2) / 2
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="bad.json"):
+        main(["vtypes", str(paths[0]), "--out", str(tmp_path / "u.xml"), "--styles", str(tmp_path / "bad.json")])
+
+
 # ---- SUMO against the package's simulator ------------------------------------------------------
 
 def periods(seed: int = 3, n: int = 3, T: int = 300, stop: bool = True, gap: float = 12.0) -> PeriodBatch:
@@ -116,6 +139,22 @@ def test_wrong_sumo_settings_are_detected(monkeypatch):
     monkeypatch.setattr(session, "sumo_options", lambda dt: ["--step-length", repr(dt)])
     out = replay(batch, idm_params=AGGRESSIVE)
     assert np.abs(out["spacing"] - ours.spacing[0].numpy()).max() > 0.01
+
+
+def test_sumo_zeroes_creeping_speeds_below_its_threshold():
+    """A documented difference (docs/sumo.md): SUMO sets a new speed under 1e-4 dt m/s to 0
+    (MSVehicle's NUMERICAL_EPS_SPEED), so its IDM never creeps off from rest when Eq. 1 gives less."""
+    sumo_required()
+    from carfollow.sumo.replay import replay
+
+    T = 100
+    for rel, creeps in ((1e-6, False), (1e-3, True)):  # the gap exceeds s0 by this fraction
+        batch = PeriodBatch.from_periods([Period("d", "p", "calibration", np.zeros(T), np.zeros(T),
+                                                 np.full(T, AGGRESSIVE["s0"] * (1 + rel)))], dtype=torch.float64)
+        ours = simulate(IDMPolicy(torch.tensor([[AGGRESSIVE[k] for k in PARAM_NAMES]], dtype=torch.float64)), batch)
+        sumo = replay(batch, idm_params=AGGRESSIVE)
+        assert 0 < ours.speed[0, 0, 1] < 1e-5 if not creeps else ours.speed[0, 0, 1] > 1e-5
+        assert (sumo["speed"][0, 1] > 0) == creeps
 
 
 def _nna_checkpoint(path, history: int, seed: int):
