@@ -19,6 +19,10 @@ setup: ## Create .venv and install torch (CPU) then the package with its dev ext
 setup-bench: setup ## Also install the benchmark extras (Stable-Baselines3, gymnasium)
 	$(PY) -m pip install -e ".[dev,bench]"
 
+# `make setup` first only when there is no .venv yet (CI runs `make setup` just before this).
+setup-sumo: $(if $(wildcard $(PY)),,setup) ## Also install the SUMO extra (eclipse-sumo, libsumo; ~250 MB download)
+	$(PY) -m pip install -e ".[dev,sumo]"
+
 test: ## Run the test suite
 	$(PY) -m pytest -q
 
@@ -58,4 +62,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean
+.PHONY: help setup setup-bench setup-sumo test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean

@@ -157,6 +157,21 @@ def test_sumo_zeroes_creeping_speeds_below_its_threshold():
         assert (sumo["speed"][0, 1] > 0) == creeps
 
 
+def test_sumo_idm_caps_the_speed_at_v0_and_says_so():
+    """The other documented difference: above v0 SUMO brakes at max(decel, 1.5) m/s^2, not by Eq. 1."""
+    sumo_required()
+    from carfollow.sumo.replay import SumoDeviation, replay
+
+    T = 50
+    batch = PeriodBatch.from_periods([Period("d", "p", "calibration", np.full(T, 35.0), np.r_[27.0, np.zeros(T - 1)],
+                                             np.r_[100.0, np.zeros(T - 1)])], dtype=torch.float64)
+    ours = simulate(IDMPolicy(torch.tensor([[CONSERVATIVE[k] for k in PARAM_NAMES]], dtype=torch.float64)), batch)
+    with pytest.warns(SumoDeviation, match="desired speed"):
+        sumo = replay(batch, idm_params=CONSERVATIVE)
+    np.testing.assert_allclose(np.diff(sumo["speed"][0, :6]) / 0.1, -1.5, atol=1e-9)
+    assert np.abs(sumo["speed"][0] - ours.speed[0, 0].numpy()).max() > 0.5
+
+
 def _nna_checkpoint(path, history: int, seed: int):
     net = BatchedMLP(1, 3 * history, 30, 1, generators([seed]))
     return save_checkpoint(path, "nna", {"net": {k: v.detach().clone() for k, v in net.state_dict().items()},

@@ -11,6 +11,7 @@ periods, which is what the SUMO tests check.
 from __future__ import annotations
 
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from ..data.dataset import DT, PeriodBatch
 from ..sim.simulator import Policy
 from .network import road_edge, straight_road
 from .session import simulation
-from .vtypes import LENGTH, write_vtypes
+from .vtypes import LENGTH, params_dict, write_vtypes
 
 #: Road before the follower's rear bumper at insertion and after the leader's last position (m).
 MARGIN = 20.0
@@ -55,12 +56,16 @@ def replay(batch: PeriodBatch, idm_params=None, policy: Policy | None = None, dt
         if types.exists():
             types.unlink()  # our own scratch file from a previous replay into this folder
         follower = "carfollow_idm" if idm_params is not None else "carfollow_policy"
-        write_vtypes(types, {follower: idm_params if idm_params is not None else _carrier_params()},
-                     dt, max_deceleration)
+        params = params_dict(idm_params if idm_params is not None else _carrier_params())
+        write_vtypes(types, {follower: params}, dt, max_deceleration)
         routes = folder / "replay.rou.xml"
-        routes.write_text(_routes(P, leader_start, rear, v_leader[:, 0], v0, follower))
+        # SUMO refuses a departure speed above the type's desired speed: such followers depart at v0
+        # and get their observed speed right after the insertion (setPreviousSpeed).
+        routes.write_text(_routes(P, leader_start, rear, v_leader[:, 0], np.minimum(v0, params["v0"]), follower))
         with simulation(net, routes, [types], dt, extra=["--no-warnings", "true"]) as ls:
             ls.simulationStep()  # inserts every vehicle at its departure state
+            for p in np.flatnonzero(v0 > params["v0"]):
+                ls.vehicle.setPreviousSpeed(f"follower{p}", float(v0[p]))
             for p in range(P):
                 ls.vehicle.setSpeedMode(f"leader{p}", 0)
             controller = None
@@ -80,12 +85,21 @@ def replay(batch: PeriodBatch, idm_params=None, policy: Policy | None = None, dt
                 if controller is not None:
                     controller.step()
                 ls.simulationStep()
+    if idm_params is not None and np.nanmax(out["speed"]) >= params["v0"] - 1e-9:
+        warnings.warn(f"a SUMO IDM follower reached its desired speed v0 = {params['v0']} m/s: SUMO caps the speed "
+                      "there and brakes faster vehicles at max(b_comf, 1.5) m/s^2, unlike Eq. 1 (docs/sumo.md)",
+                      SumoDeviation, stacklevel=2)
     return out
 
 
+class SumoDeviation(UserWarning):
+    """SUMO's IDM left the range where it equals the package's Eq. 1-3."""
+
+
 def _carrier_params() -> dict:
-    """A policy-driven follower's vType needs some car-following model; speed mode 0 bypasses it."""
-    return {"v0": 30.0, "T": 1.0, "a_max": 1.0, "b_comf": 1.5, "beta": 4.0, "s0": 2.0}
+    """A policy-driven follower's vType needs some car-following model; speed mode 0 bypasses it.
+    Its v0 (60 m/s) is the highest speed SUMO lets such a vehicle drive."""
+    return {"v0": 60.0, "T": 1.0, "a_max": 1.0, "b_comf": 1.5, "beta": 4.0, "s0": 2.0}
 
 
 def _record(ls, p: int, t: int, out: dict) -> None:

@@ -63,6 +63,8 @@ def sumo_ring_idm(n_vehicles: int, length_m: float, duration_s: float, dt: float
     if steps < 1:
         raise ValueError(f"duration {duration_s} s is shorter than one step of {dt} s")
     v_init = float(params.get("initial_speed", equilibrium_speed(idm, spacing - length)))
+    if not 0 <= v_init <= idm["v0"]:
+        raise ValueError(f"initial_speed {v_init} m/s must lie in [0, v0 = {idm['v0']}]: SUMO's IDM caps speeds at v0")
     shift = float(params.get("perturbation", 0.0))
     start = np.array([-i * spacing - (shift if i == 0 else 0.0) for i in range(n)])  # unwrapped
     repeats = math.ceil(duration_s * SPEED_CAP / length_m) + 2
