@@ -34,6 +34,9 @@ reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episode
 reproduce-quick: ## Every stage of the paper, small, in under 15 minutes on 2 cores
 	$(PY) -m carfollow.reproduce experiment=quick data=$(DATA) $(ARGS)
 
+traffic: ## Learned drivers in traffic (string stability, ring waves, traffic mix, platoons) on REPORT's models (default reports/quick)
+	$(PY) -m carfollow.traffic report=$(or $(REPORT),reports/quick) $(ARGS)
+
 tensorboard: ## TensorBoard of every reproduce run (LOGDIR=runs for jobs started by hand)
 	$(PY) -m tensorboard.main --logdir $(LOGDIR)
 
@@ -49,7 +52,10 @@ bench-update: ## One DDPG update, this tree vs BASE (default main): `make bench-
 bench-idm: ## Time of one driver's full IDM GA calibration (12 runs)
 	$(PY) experiments/bench_idm.py
 
-bench: bench-ddpg bench-ddpg-rt bench-update bench-idm ## All benchmarks
+bench-traffic: ## Closed-loop ring throughput (100 rings x 22 vehicles x 10 min), IDM and DDPGvRT, vs SUMO when installed
+	$(PY) experiments/bench_traffic.py
+
+bench: bench-ddpg bench-ddpg-rt bench-update bench-idm bench-traffic ## All benchmarks
 
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
@@ -58,4 +64,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean
+.PHONY: help setup setup-bench test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench-traffic bench traffic lint clean

@@ -132,6 +132,105 @@ class ReproduceConfig:
     """Progress bars in the calibration jobs."""
 
 
+@dataclass
+class StringStabilityConfig:
+    speeds: list[float] = field(default_factory=lambda: [5.0, 10.0, 15.0, 20.0])
+    """Equilibrium speeds tested, m/s."""
+    n_vehicles: int = 10
+    """Followers in the platoon (at least 10)."""
+    warmup: float = 60.0
+    """Seconds at the equilibrium speed before the perturbation (the platoon settles)."""
+    duration: float = 240.0
+    """Seconds simulated after the warm-up."""
+    pulse_decel: float = 0.5
+    """Braking pulse: the leader brakes at this rate (m/s^2) ..."""
+    pulse_seconds: float = 2.0
+    """... for this long, then accelerates back at the same rate (a dip of decel x seconds m/s)."""
+    sine_amplitude: float = 0.5
+    """Sinusoidal perturbations: the leader's speed amplitude, m/s ..."""
+    sine_periods: list[float] = field(default_factory=lambda: [15.0, 30.0, 60.0])
+    """... and their periods, s (IDM's instability is at long periods: docs/traffic.md)."""
+    tolerance: float = 0.005
+    """A growth per vehicle above 1 + tolerance is unstable."""
+
+
+@dataclass
+class RingConfig:
+    vehicles: int = 22
+    """Vehicles on the ring (Sugiyama et al. 2008: 22)."""
+    length: float = 230.0
+    """Circumference, m (Sugiyama et al. 2008: 230)."""
+    vehicle_length: float = 5.0
+    """Every vehicle's length, m: gap = position difference - length (docs/traffic.md)."""
+    duration: float = 600.0
+    """Simulated seconds."""
+    transient: float = 300.0
+    """Seconds left out of the wave measures (amplitude, wave speed, flow)."""
+    kick: float = 1.0
+    """Initial perturbation: vehicle 0 starts this many metres ahead of its uniform slot."""
+    threshold: float = 0.5
+    """Stop-and-go waves have formed when the speed standard deviation exceeds this, m/s."""
+
+
+@dataclass
+class MixConfig:
+    model: str = "idm"
+    """Model (a name of the report's results.json) whose calibrated drivers make the mix."""
+    shares: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
+    """Shares of aggressive drivers (k-means styles); the others are conservative."""
+    densities: list[float] = field(default_factory=lambda: [20.0, 40.0, 60.0, 80.0, 95.65, 110.0, 130.0])
+    """Ring densities, veh/km (the ring length is vehicles / density; 95.65 is Sugiyama's 22 on 230 m)."""
+    draws: int = 4
+    """Rings drawn per (share, density)."""
+
+
+@dataclass
+class PlatoonReplayConfig:
+    enabled: bool = True
+    """Replay platoons of consecutive observed followers (needs every platoon driver's model)."""
+    path: str = "${paths.data}/platoons-d${data.synth.drivers}-s${data.synth.seed}"
+    """Dataset with the platoon columns (docs/data.md); generated there when missing and ``generate``."""
+    generate: bool = True
+    """Generate synthetic platoons of the ``data.synth`` drivers (same seed: the same drivers) when missing."""
+    runs: int = 10
+    """Generated platoon runs (each gives every driver one period)."""
+    seconds: float = 120.0
+    """Length of a generated run, s."""
+    split: str = "validation"
+    """Which platoons to replay: ``calibration``, ``validation`` or ``all``."""
+
+
+@dataclass
+class TrafficConfig:
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    """The calibrated drivers' data (its styles make the traffic mix when the report has none);
+    with a report, its results.json's data settings are used instead."""
+    report: str = "reports/quick"
+    """Folder of a finished reproduce run (its results.json lists the checkpoints per model and
+    driver); TRAFFIC.md and figures/traffic_*.png are written there. Without results.json it is
+    only the output folder, and ``checkpoints`` must name the models."""
+    checkpoints: list[str] = field(default_factory=list)
+    """More checkpoints (any ``load_policy`` file): each ``path`` or ``model=path``; the driver is
+    the file's stem, the model its checkpoint's model name (or kind) unless given."""
+    models: list[str] = field(default_factory=list)
+    """Models to run (empty: every model found)."""
+    max_drivers: int = 0
+    """At most this many drivers per model (0: all)."""
+    string_stability: StringStabilityConfig = field(default_factory=StringStabilityConfig)
+    ring: RingConfig = field(default_factory=RingConfig)
+    mix: MixConfig = field(default_factory=MixConfig)
+    platoon: PlatoonReplayConfig = field(default_factory=PlatoonReplayConfig)
+    dtype: str = "float64"
+    """Precision of the closed-loop rollouts (float32 or float64)."""
+    threads: int = 1
+    """torch threads."""
+    seed: int = 0
+    """Seed of the traffic mix draws."""
+    progress: bool = True
+    """Progress bars on the long rollouts."""
+
+
 def register_configs() -> ConfigStore:
     """Store the schemas: ``train_schema``, ``data/schema`` and ``model/<kind>_schema``."""
     from .models import KINDS, load_all
@@ -140,6 +239,7 @@ def register_configs() -> ConfigStore:
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="reproduce_schema", node=ReproduceConfig)
+    cs.store(name="traffic_schema", node=TrafficConfig)
     cs.store(group="data", name="schema", node=DataConfig)
     for kind in KINDS.values():
         cs.store(group="model", name=f"{kind.kind}_schema", node=kind.config)

@@ -26,6 +26,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trip-seconds", type=float, default=1500.0, help="length of one simulated trip, s")
     p.add_argument("--spread", type=float, default=1.0,
                    help="scale of the within-style spread of driver parameters (default 1)")
+    p.add_argument("--platoons", type=int, default=0,
+                   help="instead of radar periods, write this many platoon runs: all drivers in a chain behind "
+                        "one leader, one period each per run, with the platoon columns (docs/data.md)")
+    p.add_argument("--platoon-seconds", type=float, default=120.0, help="length of a platoon run, s (default 120)")
     p.add_argument("--force", action="store_true", help="overwrite the dataset files in a non-empty DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -39,7 +43,14 @@ def main(argv: list[str] | None = None) -> int:
                           trip_seconds=args.trip_seconds, spread=args.spread)
     t0 = time.perf_counter()
     try:
-        out = write(cfg, args.out, force=args.force, progress=not args.quiet)
+        if args.platoons:
+            from .platoon import PlatoonConfig, write_platoons
+
+            runs = args.platoons
+            out = write_platoons(cfg, PlatoonConfig(runs=runs, calibration=round(0.7 * runs),
+                                                    seconds=args.platoon_seconds), args.out, force=args.force)
+        else:
+            out = write(cfg, args.out, force=args.force, progress=not args.quiet)
     except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

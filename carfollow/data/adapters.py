@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .dataset import NATIVE_COLUMNS, REQUIRED_NATIVE_COLUMNS, SPLITS, Dataset, Period
+from .dataset import NATIVE_COLUMNS, PLATOON_COLUMNS, REQUIRED_NATIVE_COLUMNS, SPLITS, Dataset, Period
 from .validate import (
     DataError,
     ValidationOptions,
     check_consistency,
     check_finite,
+    check_platoons,
     check_period,
     check_units,
     regular_time,
@@ -103,7 +104,7 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
     except pd.errors.EmptyDataError:
         raise DataError(f"{source}: the file is empty") from None
     require_columns(frame, REQUIRED_NATIVE_COLUMNS, source)
-    unknown = [c for c in frame.columns if c not in NATIVE_COLUMNS]
+    unknown = [c for c in frame.columns if c not in NATIVE_COLUMNS + PLATOON_COLUMNS]
     if unknown:
         log.debug("%s: ignoring extra column(s) %s", source, unknown)
     check_finite(frame, ["t", "v_leader", "v_follower", "spacing"], source, row_offset=2 if path.suffix == ".csv" else 0)
@@ -116,6 +117,7 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
             raise DataError(f"{source}, column 'split', row {row_base + i}: {frame['split'].iloc[i]!r} "
                             f"is not one of {SPLITS}")
     has_acc = "a_follower" in frame.columns
+    has_platoon = _platoon_columns(frame, source, row_base)
     frame = frame.reset_index(drop=True)
     frame["_row"] = np.arange(len(frame))
     periods = []
@@ -128,13 +130,46 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
                 cols["a_follower"] = acc
         split = g["split"].iloc[0] if has_split else ""
         meta = {"source": source, "driver": driver, "period": period, "split": split}
-        periods.append(_period_from_columns(g["t"].to_numpy(dtype=float), cols, meta, options,
-                                            row_base + int(g["_row"].iloc[0])))
+        p = _period_from_columns(g["t"].to_numpy(dtype=float), cols, meta, options, row_base + int(g["_row"].iloc[0]))
+        if has_platoon:
+            p.platoon, p.platoon_position = _platoon_of(g, source, row_base, driver, period)
+        periods.append(p)
+    if has_platoon:
+        check_platoons(periods, options, source)
     if not has_split:
         log.info("%s: no 'split' column; drawing %.0f%% calibration per driver (seed %d)",
                  source, 100 * calibration_fraction, split_seed)
         assign_splits(periods, calibration_fraction, split_seed)
     return finish(periods, source, path.stem, options)
+
+
+def _platoon_columns(frame: pd.DataFrame, source: str, row_base: int) -> bool:
+    """Whether the table has the optional platoon columns (both or neither; positions whole numbers >= 1)."""
+    present = [c for c in PLATOON_COLUMNS if c in frame.columns]
+    if not present:
+        return False
+    if len(present) == 1:
+        missing = [c for c in PLATOON_COLUMNS if c not in present]
+        raise DataError(f"{source}: column {present[0]!r} needs column {missing[0]!r} too (docs/data.md, Platoons)")
+    in_platoon = frame["platoon"].notna() & (frame["platoon"].astype(str) != "")
+    pos = pd.to_numeric(frame["platoon_position"], errors="coerce")
+    bad = in_platoon & ~((pos >= 1) & (pos == pos.round()))
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"{source}, column 'platoon_position', row {row_base + i}: "
+                        f"{frame['platoon_position'].iloc[i]!r} is not a whole number >= 1 "
+                        "(1 = right behind the platoon's first car)")
+    return True
+
+
+def _platoon_of(g: pd.DataFrame, source: str, row_base: int, driver, period) -> tuple[str, int]:
+    ids = g["platoon"].where(g["platoon"].notna(), "").astype(str)
+    pos = pd.to_numeric(g["platoon_position"], errors="coerce")
+    if ids.nunique() > 1 or pos.nunique(dropna=False) > 1:
+        raise DataError(f"{source}, row {row_base + int(g['_row'].iloc[0])}: period {period!r} of driver {driver!r} "
+                        "changes platoon or platoon_position within the period")
+    pid = ids.iloc[0]
+    return (pid, int(pos.iloc[0])) if pid else ("", 0)
 
 
 def assign_splits(periods: list[Period], calibration_fraction: float = 0.7, seed: int = 0) -> None:

@@ -22,6 +22,8 @@ SPLITS = ("calibration", "validation")
 
 #: Columns of the package's own long-table format (see docs/data.md).
 NATIVE_COLUMNS = ("driver", "period", "split", "t", "v_leader", "v_follower", "spacing", "a_follower")
+#: Optional columns of the long table for consecutive-vehicle chains (docs/data.md, "Platoons").
+PLATOON_COLUMNS = ("platoon", "platoon_position")
 REQUIRED_NATIVE_COLUMNS = ("driver", "period", "t", "v_leader", "v_follower", "spacing")
 
 
@@ -38,6 +40,8 @@ class Period:
     a_follower: np.ndarray | None = None  # m/s^2, shape (T,), when recorded
     t0: float = 0.0  # s, time of the first sample in the source
     source: str = ""  # file the period came from, for error messages
+    platoon: str = ""  # id of the platoon the follower drove in ("" when not part of one)
+    platoon_position: int = 0  # 1 = right behind the platoon's first car, k follows k - 1
 
     def __len__(self) -> int:
         return len(self.v_follower)
@@ -209,7 +213,20 @@ class Dataset:
             }))
         if not frames:
             return pd.DataFrame(columns=list(NATIVE_COLUMNS))
-        return pd.concat(frames, ignore_index=True)
+        frame = pd.concat(frames, ignore_index=True)
+        if any(p.platoon for p in self.periods):
+            frame["platoon"] = np.repeat([p.platoon for p in self.periods], [len(p) for p in self.periods])
+            frame["platoon_position"] = np.repeat([p.platoon_position for p in self.periods],
+                                                  [len(p) for p in self.periods])
+        return frame
+
+    def platoons(self) -> dict[str, list[Period]]:
+        """Platoon id -> its periods ordered by ``platoon_position`` (only periods in a platoon)."""
+        out: dict[str, list[Period]] = {}
+        for p in self.periods:
+            if p.platoon:
+                out.setdefault(p.platoon, []).append(p)
+        return {k: sorted(v, key=lambda p: p.platoon_position) for k, v in out.items()}
 
     def save(self, path: str | Path) -> Path:
         """Write the package format: ``.parquet`` or ``.csv`` by the file's suffix. Refuses to overwrite."""

@@ -43,6 +43,9 @@ class ValidationOptions:
     """Warn when spacing departs from the integral of relative speed by more than this RMS, m."""
     min_length: int = 2
     """Shortest period accepted, samples."""
+    platoon_speed_tol: float = 0.1
+    """In a platoon, the leader speed of position k must equal the follower speed of position k - 1
+    within this (m/s, largest difference): they are the same car."""
 
 
 def where(source: str, column: str | None = None, row: int | None = None) -> str:
@@ -180,3 +183,31 @@ def check_units(periods: list[Period], opts: ValidationOptions, source: str, dt:
             + ". Feet read as metres give exactly this (1 ft = 0.3048 m): convert to SI, or pick the "
             "adapter that knows the units (e.g. --format ngsim_i80). Disable with check_units=false."
         )
+
+
+def check_platoons(periods: list[Period], opts: ValidationOptions, source: str) -> None:
+    """The periods of each platoon are one chain of consecutive vehicles: positions 1..K once each,
+    the same time samples, and the leader of position k is the follower of position k - 1."""
+    groups: dict[str, list[Period]] = {}
+    for p in periods:
+        if p.platoon:
+            groups.setdefault(p.platoon, []).append(p)
+    for pid, group in groups.items():
+        group = sorted(group, key=lambda p: p.platoon_position)
+        positions = [p.platoon_position for p in group]
+        if positions != list(range(1, len(group) + 1)):
+            raise DataError(f"{source}, column 'platoon_position': platoon {pid!r} has positions {positions}; "
+                            f"expected 1..{len(group)}, each once")
+        for ahead, p in zip(group, group[1:]):
+            if len(p) != len(ahead) or abs(p.t0 - ahead.t0) > 1e-6:
+                raise DataError(f"{source}: platoon {pid!r}: position {p.platoon_position} (period {p.period!r}) "
+                                f"covers t0={p.t0:g} s, {len(p)} samples, but position {ahead.platoon_position} "
+                                f"(period {ahead.period!r}) t0={ahead.t0:g} s, {len(ahead)} samples; a platoon's "
+                                "periods must share their time samples")
+            diff = np.abs(p.v_leader - ahead.v_follower)
+            if diff.max() > opts.platoon_speed_tol:
+                i = int(np.argmax(diff))
+                raise DataError(f"{source}: platoon {pid!r}: v_leader of position {p.platoon_position} (period "
+                                f"{p.period!r}) differs from v_follower of position {ahead.platoon_position} by "
+                                f"{diff[i]:.3g} m/s at sample {i} (tolerance {opts.platoon_speed_tol:g}); "
+                                "the leader of position k must be the follower of position k - 1")

@@ -56,17 +56,38 @@ def kinematic_step(speed: torch.Tensor, rel_speed: torch.Tensor, spacing: torch.
 
     ``out``: three tensors (speed, rel_speed, spacing) to write the next state into instead of
     allocating it (same operations in the same order, so the same values; not differentiable).
+
+    The step is its two halves, :func:`advance_speed` then :func:`advance_gap`: a closed loop
+    (:mod:`carfollow.sim.chain`) calls them apart, since there a vehicle's next leader speed is
+    the next speed of the vehicle ahead, known only once every speed has advanced.
     """
     if out is None:
-        speed_next = torch.clamp(speed + acceleration * dt, min=0.0)
-        rel_next = leader_next - speed_next
-        spacing_next = spacing + 0.5 * (rel_speed + rel_next) * dt
-        return speed_next, rel_next, spacing_next
+        speed_next = advance_speed(speed, acceleration, dt)
+        return (speed_next, *advance_gap(rel_speed, spacing, leader_next, speed_next, dt))
     speed_next, rel_next, spacing_next = out
-    torch.mul(acceleration, dt, out=speed_next).add_(speed).clamp_min_(0.0)
+    advance_speed(speed, acceleration, dt, out=speed_next)
+    advance_gap(rel_speed, spacing, leader_next, speed_next, dt, out=(rel_next, spacing_next))
+    return speed_next, rel_next, spacing_next
+
+
+def advance_speed(speed: torch.Tensor, acceleration: torch.Tensor, dt: float = DT, out=None) -> torch.Tensor:
+    """Eq. 3's first line: ``v(t+1) = max(0, v(t) + a(t) dt)`` (into ``out`` when given)."""
+    if out is None:
+        return torch.clamp(speed + acceleration * dt, min=0.0)
+    return torch.mul(acceleration, dt, out=out).add_(speed).clamp_min_(0.0)
+
+
+def advance_gap(rel_speed: torch.Tensor, spacing: torch.Tensor, leader_next: torch.Tensor,
+                speed_next: torch.Tensor, dt: float = DT, out=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 3's second and third lines: ``dv(t+1) = v_leader(t+1) - v(t+1)`` and the trapezoid
+    ``S(t+1) = S(t) + (dv(t) + dv(t+1)) / 2 dt`` (into the two tensors ``out`` when given)."""
+    if out is None:
+        rel_next = leader_next - speed_next
+        return rel_next, spacing + 0.5 * (rel_speed + rel_next) * dt
+    rel_next, spacing_next = out
     torch.sub(leader_next, speed_next, out=rel_next)
     torch.add(rel_speed, rel_next, out=spacing_next).mul_(0.5).mul_(dt).add_(spacing)
-    return speed_next, rel_next, spacing_next
+    return rel_next, spacing_next
 
 
 def push_history(history: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -221,7 +242,14 @@ def _simulate_preallocated(policy: Policy, obs: PeriodBatch, dt: float) -> Rollo
 
 
 def _rollout(speed, rel_speed, spacing, acceleration, obs: PeriodBatch) -> Rollout:
-    crashed = (spacing <= 0) & obs.mask
+    collided, first = collisions(spacing, obs.mask)
+    return Rollout(speed, rel_speed, spacing, acceleration, observed=obs, collided=collided, collision_step=first)
+
+
+def collisions(spacing: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The collision accounting of every rollout: ``(..., T)`` spacings -> (collided: spacing <= 0 on
+    a real sample, bool ``(...)``; the first such step, -1 if none)."""
+    crashed = (spacing <= 0) & mask
     collided = crashed.any(dim=-1)
     first = torch.where(collided, crashed.to(torch.uint8).argmax(dim=-1), torch.full_like(collided, -1, dtype=torch.long))
-    return Rollout(speed, rel_speed, spacing, acceleration, observed=obs, collided=collided, collision_step=first)
+    return collided, first

@@ -1,0 +1,132 @@
+"""TRAFFIC.md: the traffic job's section of the report (beside REPORT.md), from traffic.json."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..ledger import write_atomic
+
+
+def _f(x, digits: int = 2) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{digits}f}"
+
+
+def _median(xs) -> float:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return float(np.median(xs)) if xs else math.nan
+
+
+def string_table(models: dict) -> list[str]:
+    lines = ["| model | v_e (m/s) | unstable drivers | median growth, pulse L2 | median growth, sine (worst period) | collisions |",
+             "|---|---|---|---|---|---|"]
+    for m, e in models.items():
+        per = e.get("string_stability") or {}
+        if not per:
+            continue
+        n_speeds = len(next(iter(per.values())))
+        for k in range(n_speeds):
+            rows = [per[d][k] for d in per]
+            unstable = sum(r["verdict"] == "unstable" for r in rows)
+            pulse = _median([r["perturbations"]["pulse"]["growth"] for r in rows])
+            sines = [max(v["growth"] for name, v in r["perturbations"].items() if name != "pulse") for r in rows]
+            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)} | {_f(pulse, 3)} | "
+                         f"{_f(_median(sines), 3)} | {sum(r['collisions'] for r in rows)} |")
+    return lines
+
+
+def ring_table(models: dict) -> list[str]:
+    lines = ["| model | rings with waves | formed at (s, median) | amplitude (m/s, median) | wave speed (km/h, median) "
+             "| mean speed (m/s) | min speed (m/s) | rings with collisions |", "|---|---|---|---|---|---|---|---|"]
+    for m, e in models.items():
+        rows = list((e.get("ring") or {}).values())
+        if not rows:
+            continue
+        lines.append(f"| {m} | {sum(r['formed'] for r in rows)}/{len(rows)} | {_f(_median([r['formed_at'] for r in rows]), 0)} "
+                     f"| {_f(_median([r['amplitude'] for r in rows]))} | {_f(_median([r['wave_speed_kmh'] for r in rows]), 1)} "
+                     f"| {_f(_median([r['mean_speed'] for r in rows]))} | {_f(min(r['min_speed'] for r in rows))} "
+                     f"| {sum(r['collisions'] > 0 for r in rows)}/{len(rows)} |")
+    return lines
+
+
+def mix_table(mix: dict) -> list[str]:
+    summary = mix["summary"]
+    densities = sorted({r["density"] for r in summary})
+    lines = ["| aggressive share | " + " | ".join(f"q at {d:g} veh/km" for d in densities)
+             + " | rings with waves | wave speed (km/h) | collisions |",
+             "|---|" + "---|" * (len(densities) + 3)]
+    for share in sorted({r["share"] for r in summary}):
+        g = {r["density"]: r for r in summary if r["share"] == share}
+        waves = [r["wave_speed_kmh"] for r in g.values() if r["waves"]]
+        lines.append(f"| {100 * share:.0f}% | " + " | ".join(f"{g[d]['flow']:.0f}" for d in densities)
+                     + f" | {sum(r['waves'] for r in g.values())}/{sum(r['rings'] for r in g.values())}"
+                     + f" | {_f(_median(waves), 1)} | {sum(r['collisions'] for r in g.values())} |")
+    return lines
+
+
+def platoon_table(platoon: dict) -> list[str]:
+    lines = ["| model | platoons x vehicles | spacing RMSPE closed loop | open loop | speed RMSPE closed loop | open loop "
+             "| collisions closed / open |", "|---|---|---|---|---|---|---|"]
+    for m, r in platoon["models"].items():
+        def pooled(kind, metric):
+            return _median([v[metric] for v in r[kind].values()])
+        cc = sum(v["collisions"] for v in r["closed"].values())
+        oc = sum(v["collisions"] for v in r["open"].values())
+        lines.append(f"| {m} | {r['platoons']} x {r['vehicles']} | {_f(pooled('closed', 'spacing_rmspe'), 3)} "
+                     f"| {_f(pooled('open', 'spacing_rmspe'), 3)} | {_f(pooled('closed', 'speed_rmspe'), 3)} "
+                     f"| {_f(pooled('open', 'speed_rmspe'), 3)} | {cc} / {oc} |")
+    return lines
+
+
+def write_traffic_report(res: dict, out: Path) -> Path:
+    cfg = res["config"]
+    ss, rc, mc = cfg["string_stability"], cfg["ring"], cfg["mix"]
+    models = res["models"]
+    lines = ["# Learned drivers in traffic", "",
+             f"Profile: {res.get('profile') or '-'}. Every number comes from the package's closed-loop simulator "
+             "(`carfollow.sim.chain`, the paper's Eq. 3 for every vehicle); formulas and sources in docs/traffic.md. "
+             f"Wall time {res['timings']['total']:.0f} s.", "",
+             "## String stability", "",
+             f"Platoons of {ss['n_vehicles']} followers of one driver's model at its equilibrium gap; after "
+             f"{ss['warmup']:g} s the leader brakes at {ss['pulse_decel']:g} m/s^2 for {ss['pulse_seconds']:g} s and back, "
+             f"or oscillates by {ss['sine_amplitude']:g} m/s with periods {', '.join(f'{p:g}' for p in ss['sine_periods'])} s. "
+             "Growth: the geometric mean, over the platoon, of the ratio of the speed-deviation norm (pulse: L2; sine: "
+             f"amplitude) from vehicle i-1 to i; unstable when a growth exceeds 1 + {ss['tolerance']:g} or a vehicle collides. "
+             "One row per model and equilibrium speed, over its drivers.", ""]
+    lines += string_table(models)
+    lines += ["", "## Stop-and-go waves on the ring", "",
+              f"{rc['vehicles']} vehicles of one driver's model ({rc['vehicle_length']:g} m long) on a {rc['length']:g} m "
+              f"circuit (Sugiyama et al. 2008), started uniform at the median equilibrium speed with vehicle 0 "
+              f"{rc['kick']:g} m ahead of its slot; {rc['duration']:g} s, measures after {rc['transient']:g} s. Waves: "
+              f"speed standard deviation above {rc['threshold']:g} m/s. One ring per driver.", ""]
+    lines += ring_table(models)
+    lines += [""]
+    for m in models:
+        p = out / "figures" / f"traffic_ring_{m}.png"
+        if p.exists():
+            lines += [f"![time-space diagram, {m}](figures/{p.name})", ""]
+    if res.get("mix"):
+        mix = res["mix"]
+        n_a = sum(s == "aggressive" for s in mix["styles"].values())
+        lines += ["## Traffic mix of driver archetypes", "",
+                  f"Rings of {rc['vehicles']} {mix['model']} vehicles, each drawn from the calibrated drivers: aggressive "
+                  f"(k-means style; {n_a} of {len(mix['styles'])} drivers) with probability = share, else conservative; "
+                  f"{mc['draws']} rings per share and density. Flow q = density x mean speed (veh/h) after the transient.", ""]
+        lines += mix_table(mix)
+        lines += ["", "![fundamental diagram](figures/traffic_fundamental.png)", ""]
+    if res.get("platoon") and res["platoon"]["models"]:
+        pl = res["platoon"]
+        lines += ["## Platoon replay against observation", "",
+                  f"{pl['split']} platoons of `{pl['path']}`: the observed first car is replayed, every follower is its "
+                  "driver's model behind the simulated car ahead (closed loop), scored against its own observed "
+                  "trajectory; open loop = the same followers behind their observed leaders. Median over drivers of the "
+                  "pooled RMSPE (Eq. 5/6).", ""]
+        lines += platoon_table(pl)
+        lines += [""]
+    path = out / "TRAFFIC.md"
+    write_atomic(path, "\n".join(lines) + "\n")
+    return path
