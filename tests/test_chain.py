@@ -64,7 +64,7 @@ def test_each_follower_follows_the_simulated_vehicle_ahead():
     B, N, T = 3, 4, 120
     lead = leaders.braking_pulse(torch.tensor([8.0, 10.0, 12.0]), T, start=5.0)
     drivers = Drivers.per_vehicle([pol["idm"], pol["ddpg_vrt"], pol["idm"], pol["ddpg_vrt"]], B)
-    assert len(drivers.groups()) == 2
+    assert len(drivers.groups()) == 2  # one act call per policy object
     roll = simulate_platoon(drivers, lead, lead[:, :1].expand(B, N).clone(), torch.full((B, N), 20.0))
     ahead = torch.cat([lead.unsqueeze(1), roll.speed[:, :-1]], dim=1)
     torch.testing.assert_close(roll.rel_speed, ahead - roll.speed, rtol=0, atol=1e-12)
@@ -139,3 +139,28 @@ def test_equilibrium_gap_of_idm():
     v = torch.tensor([5.0, 10.0, 20.0], dtype=torch.float64)
     expected = (2.0 + v * 1.4) / torch.sqrt(1 - (v / 30.0) ** 4)
     torch.testing.assert_close(equilibrium_gap(idm, v), expected, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["idm", "nna_rt", "ddpg_vrt", "rnn", "loess"])
+def test_stacked_policies_of_one_kind_drive_as_they_do_alone(kind):
+    # Three drivers of one kind (different weights), unequal numbers of vehicles: one stacked act
+    # call a step, the same trajectories as one call per driver (bit for bit for elementwise kinds).
+    make = {"idm": lambda k: IDMPolicy(torch.tensor([[30.0, 1.0 + 0.3 * k, 1.0 + 0.2 * k, 1.5, 4.0, 2.0]])),
+            "nna_rt": lambda k: MLPPolicy(BatchedMLP(1, 30, 100, 1, generators([k])).requires_grad_(False), 10, 3.0),
+            "ddpg_vrt": lambda k: DDPGPolicy(BatchedMLP(1, 30, 100, 1, generators([k])).requires_grad_(False), 10, 3.0),
+            "rnn": lambda k: RNNPolicy(RNNNet(1, 20, generators([k])).requires_grad_(False), 3.0),
+            "loess": lambda k: GridPolicy(torch.randn(1, 5, 7, 6, generator=torch.Generator().manual_seed(k)),
+                                          torch.tensor([[-5.0, 0.0, 0.0]]), torch.tensor([[5.0, 80.0, 30.0]]))}[kind]
+    pols = [make(k) for k in range(3)]
+    index = torch.tensor([[0, 1, 0, 2, 0], [2, 2, 1, 0, 1]])
+    stacked, alone = Drivers(pols, index), Drivers(pols, index, stack=False)
+    assert len(stacked.groups()) == 1 and len(alone.groups()) == 3
+    B, T = 2, 150
+    lead = leaders.sinusoid(torch.tensor([9.0, 12.0]), T, amplitude=2.0, period=8.0, start=2.0)
+    s0 = torch.full((B, 5), 15.0, dtype=torch.float64)
+    a = simulate_platoon(stacked, lead, lead[:, :1].expand(B, 5).clone(), s0)
+    b = simulate_platoon(alone, lead, lead[:, :1].expand(B, 5).clone(), s0)
+    if kind in ("idm", "loess"):
+        assert torch.equal(a.spacing, b.spacing)
+    else:
+        torch.testing.assert_close(a.spacing, b.spacing, rtol=0, atol=1e-4)

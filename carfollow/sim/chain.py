@@ -37,11 +37,14 @@ class Drivers:
 
     Every policy holds one model (``M = 1``, as :func:`~carfollow.models.checkpoint.load_policy`
     returns). The vehicles driven by one policy *object* are evaluated together, in one ``act``
-    call per step, whatever their platoon or position; give vehicles the same object to batch them.
+    call per step, whatever their platoon or position; distinct objects of one kind are stacked
+    into one call too (``stack``, see :meth:`groups`).
     """
 
     policies: Sequence[Policy]
     index: torch.Tensor  # (B, N) long
+    stack: bool = True
+    """Stack distinct policies of one kind into one M-model policy (one ``act`` call for all)."""
 
     def __post_init__(self):
         self.index = torch.as_tensor(self.index, dtype=torch.long)
@@ -66,21 +69,49 @@ class Drivers:
     def shape(self) -> tuple[int, int]:
         return tuple(self.index.shape)
 
-    def groups(self) -> list[tuple[Policy, torch.Tensor | None]]:
-        """(policy object, flat indices of its vehicles in ``B * N`` order, or None for all of them)."""
+    def groups(self) -> list[Group]:
+        """The ``act`` calls of one step: the vehicles of each policy object, and, with ``stack``,
+        the objects of one kind stacked into one policy of M models
+        (:func:`carfollow.models.stacking.stack`)."""
+        flat = self.index.reshape(-1)
         by_object: dict[int, list[int]] = {}
-        first: dict[int, Policy] = {}
+        objects: dict[int, Policy] = {}
         for k, p in enumerate(self.policies):
             by_object.setdefault(id(p), []).append(k)
-            first.setdefault(id(p), p)
-        flat = self.index.reshape(-1)
+            objects.setdefault(id(p), p)
+        cells = {key: torch.isin(flat, torch.as_tensor(ks)).nonzero(as_tuple=True)[0] for key, ks in by_object.items()}
+        used = [key for key in by_object if len(cells[key])]
+        if len(used) == 1 and len(cells[used[0]]) == len(flat):
+            return [Group(objects[used[0]], None, None)]
+        if not self.stack:
+            return [Group(objects[key], cells[key].unsqueeze(0), None) for key in used]
+        from ..models.stacking import stack
+
+        by_type: dict[tuple, list[int]] = {}
+        for key in used:
+            p = objects[key]
+            by_type.setdefault((type(p), int(p.history)), []).append(key)
         out = []
-        for key, ks in by_object.items():
-            cells = torch.isin(flat, torch.as_tensor(ks)).nonzero(as_tuple=True)[0]
-            if len(cells) == 0:
+        for keys in by_type.values():
+            stacked = stack([objects[k] for k in keys]) if len(keys) > 1 else None
+            if stacked is None:
+                out += [Group(objects[k], cells[k].unsqueeze(0), None) for k in keys]
                 continue
-            out.append((first[key], None if len(cells) == len(flat) else cells))
+            width = max(len(cells[k]) for k in keys)
+            table = torch.stack([torch.cat([cells[k], cells[k][:1].expand(width - len(cells[k]))]) for k in keys])
+            valid = torch.stack([torch.arange(width) < len(cells[k]) for k in keys])
+            out.append(Group(stacked, table, None if bool(valid.all()) else valid))
         return out
+
+
+@dataclass
+class Group:
+    """One ``act`` call per step: ``policy`` (M models) on the vehicles ``cells`` ``(M, P)`` (flat
+    ``B * N`` indices; None: all vehicles, M = 1); ``valid`` marks the real cells of a padded table."""
+
+    policy: Policy
+    cells: torch.Tensor | None
+    valid: torch.Tensor | None
 
 
 @dataclass
@@ -170,7 +201,7 @@ def _roll(drivers: Drivers, speed0: torch.Tensor, spacing0: torch.Tensor, T: int
     if T < 1:
         raise ValueError(f"need at least one step, got {T}")
     groups = drivers.groups()
-    H = max(int(p.history) for p, _ in groups)
+    H = max(int(g.policy.history) for g in groups)
     C = B * N
     with torch.no_grad():
         speed = speed0.clone()
@@ -188,22 +219,26 @@ def _roll(drivers: Drivers, speed0: torch.Tensor, spacing0: torch.Tensor, T: int
         accs = speed.new_empty((T, B, N))
         accs[T - 1] = 0.0
         acc_flat = speed.new_empty(C)
-        memories = [p.initial_memory((1, C if cells is None else len(cells)), speed) for p, cells in groups]
-        whole = len(groups) == 1 and groups[0][1] is None
+        memories = [g.policy.initial_memory((1, C) if g.cells is None else tuple(g.cells.shape), speed) for g in groups]
+        targets = [None if g.cells is None else (g.cells.reshape(-1), g.cells[g.valid] if g.valid is not None else
+                                                 g.cells.reshape(-1)) for g in groups]
+        whole = groups[0].cells is None
         bar = tqdm(total=T - 1, desc=desc, unit="step", disable=not progress, leave=False, mininterval=1.0)
         for t in range(T - 1):
             row = t + H - 1
-            for g, (policy, cells) in enumerate(groups):
-                h = int(policy.history)
+            for g, group in enumerate(groups):
+                h = int(group.policy.history)
                 window = flat[row + 1 - h:row + 1]  # (h, 3, C)
-                if cells is not None:
-                    window = window[..., cells]
-                acc, memories[g] = policy.act(window.permute(2, 0, 1).unsqueeze(0), memories[g])
                 if whole:
+                    acc, memories[g] = group.policy.act(window.permute(2, 0, 1).unsqueeze(0), memories[g])
                     acc_flat = acc[0]
-                else:
-                    acc_flat[cells] = acc[0]
-            acc = acc_flat.view(B, N)
+                    continue
+                gather, scatter = targets[g]
+                M, P = group.cells.shape
+                window = window[..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
+                acc, memories[g] = group.policy.act(window, memories[g])
+                acc_flat[scatter] = acc.reshape(-1) if group.valid is None else acc[group.valid]
+            acc = acc_flat.reshape(B, N)
             now = states[row]
             nxt = states[row + 1]
             speed_next = advance_speed(now[0], acc, dt, out=nxt[0])

@@ -27,7 +27,7 @@ from ..sim.chain import Drivers, ring_start, simulate_ring
 from .mix import fundamental_figure, mix_experiment, summarize_mix
 from .replay import replay_platoons
 from .ring import ring_measures, time_space_figure
-from .stability import string_stability
+from .stability import string_stability_many
 
 log = logging.getLogger("carfollow.traffic")
 
@@ -96,9 +96,10 @@ def run(cfg: DictConfig, out: str | Path) -> dict:
 
     t0 = time.perf_counter()
     for m, pols in policies.items():
-        per = {d: string_stability(p, cfg.string_stability, progress=cfg.progress, desc=f"string {m} {d}")
-               for d, p in pols.items()}
-        res["models"][m]["string_stability"] = per
+        names = list(pols)
+        per = string_stability_many([pols[d] for d in names], cfg.string_stability, progress=cfg.progress,
+                                    desc=f"string stability {m}")
+        res["models"][m]["string_stability"] = dict(zip(names, per))
     timings["string_stability"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -6,8 +6,9 @@ From a :class:`~carfollow.sim.chain.ChainRollout` of rings (docs/traffic.md has 
   transient (pooled over vehicles and time), m/s;
 * ``formed``: ``amplitude > threshold``; ``formed_at``: the first time the standard deviation of
   the speeds across the vehicles exceeds ``threshold`` (s, NaN if never);
-* ``wave_speed``: the lag ``tau`` that maximises the cross-correlation of the speed deviations of
-  consecutive vehicles (i - 1 -> i, averaged over the pairs) gives ``c = v_mean - (L / N) / tau``
+* ``wave_speed``: the lag ``tau`` (up to ``max_lag``) that maximises the cross-correlation of the
+  speed deviations of consecutive vehicles (i - 1 -> i, summed over the pairs, divided by the
+  number of overlapping samples) gives ``c = v_mean - (L / N) / tau``
   (the wave reaches the vehicle ``L / N`` m behind ``tau`` s later, while it drove
   ``v_mean tau``), in km/h, negative upstream; NaN without waves;
 * ``mean_speed``, ``density`` (veh/km) and ``flow = density x mean_speed`` (veh/h): a point of
@@ -65,7 +66,7 @@ def wave_speed(speed: np.ndarray, length: float, dt: float, max_lag: float = 20.
     # corr[k] = sum_t dev_{i-1}(t) dev_i(t + k), summed over the pairs
     corr = np.fft.irfft((np.conj(ahead) * spec).sum(axis=0), n_fft)
     kmax = min(int(max_lag / dt), T - 1)
-    window = corr[1:kmax + 1]
+    window = corr[1:kmax + 1] / (T - np.arange(1, kmax + 1))  # per overlapping sample: no bias to short lags
     j = int(np.argmax(window))
     lag = j + 1.0
     if 0 < j < len(window) - 1:  # parabolic refinement of the peak

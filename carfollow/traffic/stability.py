@@ -34,10 +34,17 @@ def perturbations(cfg: StringStabilityConfig) -> list[str]:
 def string_stability(policy: Policy, cfg: StringStabilityConfig, dt: float = DT, progress: bool = False,
                      desc: str = "string stability") -> list[dict]:
     """One dict per equilibrium speed: ``speed``, ``gap``, per perturbation the per-vehicle norms,
-    ratios and growth, ``collisions`` and the ``verdict``. All platoons in one batched rollout."""
+    ratios and growth, ``collisions`` and the ``verdict``."""
+    return string_stability_many([policy], cfg, dt, progress, desc)[0]
+
+
+def string_stability_many(policies: Sequence[Policy], cfg: StringStabilityConfig, dt: float = DT,
+                          progress: bool = False, desc: str = "string stability") -> list[list[dict]]:
+    """:func:`string_stability` of several models (e.g. every driver's) in one batched rollout:
+    ``D x speeds x (1 + perturbations)`` platoons, platoon b driven by its model alone."""
     speeds = torch.as_tensor(cfg.speeds, dtype=torch.float64)
     names = perturbations(cfg)
-    n_cases = 1 + len(names)  # reference first
+    S, n_cases, D, N = len(speeds), 1 + len(names), len(policies), cfg.n_vehicles  # the reference first
     steps = int(round((cfg.warmup + cfg.duration) / dt)) + 1
     start = int(round(cfg.warmup / dt))
     rows = []
@@ -45,41 +52,39 @@ def string_stability(policy: Policy, cfg: StringStabilityConfig, dt: float = DT,
         rows.append(leaders.constant(v, steps))
         rows.append(leaders.braking_pulse(v, steps, cfg.warmup, cfg.pulse_decel, cfg.pulse_seconds, dt))
         rows += [leaders.sinusoid(v, steps, cfg.sine_amplitude, p, cfg.warmup, dt) for p in cfg.sine_periods]
-    lead = torch.cat(rows)  # (S * n_cases, T)
-    B, N = lead.shape[0], cfg.n_vehicles
-    gaps = equilibrium_gap(policy, speeds)
-    speed0 = speeds.repeat_interleave(n_cases).unsqueeze(1).expand(B, N).clone()
-    spacing0 = gaps.repeat_interleave(n_cases).unsqueeze(1).expand(B, N).clone()
-    roll = simulate_platoon(Drivers.uniform(policy, B, N), lead, speed0, spacing0, dt=dt, progress=progress,
-                            desc=desc)
-    speed = torch.cat([lead.unsqueeze(1), roll.speed], dim=1).view(len(speeds), n_cases, N + 1, steps)
-    crashed = roll.collided.view(len(speeds), n_cases, N).any(dim=(1, 2))
+    lead = torch.cat(rows).repeat(D, 1)  # (D * S * n_cases, T)
+    B = lead.shape[0]
+    gaps = torch.stack([equilibrium_gap(p, speeds) for p in policies])  # (D, S)
+    speed0 = speeds.repeat_interleave(n_cases).repeat(D).unsqueeze(1).expand(B, N).clone()
+    spacing0 = gaps.repeat_interleave(n_cases, dim=1).reshape(B, 1).expand(B, N).clone()
+    index = torch.arange(D).repeat_interleave(S * n_cases).unsqueeze(1).expand(B, N).clone()
+    roll = simulate_platoon(Drivers(list(policies), index), lead, speed0, spacing0, dt=dt, progress=progress, desc=desc)
+    speed = torch.cat([lead.unsqueeze(1), roll.speed], dim=1).view(D, S, n_cases, N + 1, steps)
+    collided = roll.collided.view(D, S, n_cases, N)
+    half = (steps - start) // 2
     out = []
-    half = start + (steps - start) // 2
-    for k, v in enumerate(speeds.tolist()):
-        dev = (speed[k, 1:] - speed[k, :1])[..., start:]  # (cases, N + 1, T')
-        res = {"speed": v, "gap": float(gaps[k]), "collisions": int(roll.collided.view(len(speeds), n_cases, N)[k].sum()),
-               "perturbations": {}}
-        unstable = bool(crashed[k])
-        for j, name in enumerate(names):
-            d = dev[j]
-            l2 = torch.sqrt((d ** 2).sum(-1) * dt)
-            if name == "pulse":
-                peak = d.abs().amax(-1)
-            else:
-                peak = math.sqrt(2.0) * torch.sqrt((d[:, half - start:] ** 2).mean(-1))
-            entry = {}
-            for label, norm in (("l2", l2), ("linf" if name == "pulse" else "amplitude", peak)):
-                ratio = norm[1:] / norm[:-1].clamp_min(1e-300)
-                growth = float((norm[-1] / norm[0].clamp_min(1e-300)) ** (1.0 / N))
-                entry[label] = {"norms": norm.tolist(), "ratios": ratio.tolist(), "growth": growth,
-                                "max_ratio": float(ratio.max())}
-            key = "l2" if name == "pulse" else "amplitude"
-            entry["growth"] = entry[key]["growth"]
-            unstable |= not (entry["growth"] <= 1.0 + cfg.tolerance)  # NaN (a diverged run) is unstable
-            res["perturbations"][name] = entry
-        res["verdict"] = "unstable" if unstable else "stable"
-        out.append(res)
+    for m in range(D):
+        per_speed = []
+        for k, v in enumerate(speeds.tolist()):
+            dev = (speed[m, k, 1:] - speed[m, k, :1])[..., start:]  # (perturbations, N + 1, T')
+            res = {"speed": v, "gap": float(gaps[m, k]), "collisions": int(collided[m, k].sum()), "perturbations": {}}
+            unstable = bool(collided[m, k].any())
+            for j, name in enumerate(names):
+                d = dev[j]
+                l2 = torch.sqrt((d ** 2).sum(-1) * dt)
+                peak = d.abs().amax(-1) if name == "pulse" else math.sqrt(2.0) * torch.sqrt((d[:, half:] ** 2).mean(-1))
+                entry = {}
+                for label, norm in (("l2", l2), ("linf" if name == "pulse" else "amplitude", peak)):
+                    ratio = norm[1:] / norm[:-1].clamp_min(1e-300)
+                    growth = float((norm[-1] / norm[0].clamp_min(1e-300)) ** (1.0 / N))
+                    entry[label] = {"norms": norm.tolist(), "ratios": ratio.tolist(), "growth": growth,
+                                    "max_ratio": float(ratio.max())}
+                entry["growth"] = entry["l2" if name == "pulse" else "amplitude"]["growth"]
+                unstable |= not (entry["growth"] <= 1.0 + cfg.tolerance)  # NaN (a diverged run) is unstable
+                res["perturbations"][name] = entry
+            res["verdict"] = "unstable" if unstable else "stable"
+            per_speed.append(res)
+        out.append(per_speed)
     return out
 
 
