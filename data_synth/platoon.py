@@ -10,13 +10,20 @@ its relative speed. Each driver gets one period per run, with the run's ``platoo
 the same seed, driver count, aggressive fraction and spread (the drivers are drawn first, from
 the same generator), so models calibrated on that dataset can drive these platoons.
 
-The leader: a target speed that jumps every 8-30 s to a value uniform in [0, 1.3 x the run's
-base speed] (a stop with probability 0.15), followed with a first-order lag of 3 s, its
-acceleration clipped to [-3, 2] m/s^2; the base speed of a run is uniform in [6, 18] m/s.
+The human driver model was built for one car behind a leader; in a chain its delays sometimes
+add up to a collision at the tail. Such a run is drawn again (new order and leader, at most
+``MAX_ATTEMPTS`` times, logged), so the platoons kept are collision-free: a selection, said here.
+
+The leader: a target speed that jumps every 8-30 s to a value uniform in [0.3, 1.3] x the run's
+base speed (a stop with probability 0.15); the leader's aim moves towards it at -0.8/+0.6 m/s^2
+(as the radar leaders' of ``data_synth.radar``) and the leader follows its aim with a
+first-order lag of 3 s, its acceleration clipped to [-3, 2] m/s^2; the base speed of a run is
+uniform in [6, 18] m/s.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +35,10 @@ from carfollow.sim.simulator import advance_gap, advance_speed
 
 from .driver import DriverBank
 from .generate import GeneratorConfig, draw_drivers
+
+log = logging.getLogger("data_synth")
+#: Draws of a run (order and leader) before giving up when the synthetic drivers collide.
+MAX_ATTEMPTS = 20
 
 
 @dataclass
@@ -44,14 +55,44 @@ def leader_speed(rng: np.random.Generator, steps: int, warmup: int, dt: float = 
     base = rng.uniform(6.0, 18.0)
     v = np.empty(steps)
     v[0] = base
-    target, next_change = base, warmup
+    target, aim, next_change = base, base, warmup
     for t in range(1, steps):
         if t >= next_change:
-            target = 0.0 if rng.random() < 0.15 else rng.uniform(0.0, 1.3 * base)
+            target = 0.0 if rng.random() < 0.15 else rng.uniform(0.3 * base, 1.3 * base)
             next_change = t + int(rng.uniform(8.0, 30.0) / dt)
-        a = np.clip((target - v[t - 1]) / 3.0, -3.0, 2.0)
+        aim += float(np.clip(target - aim, -0.8 * dt, 0.6 * dt))
+        a = np.clip((aim - v[t - 1]) / 3.0, -3.0, 2.0)
         v[t] = max(0.0, v[t - 1] + a * dt)
     return v
+
+
+def _run(drivers, rng: np.random.Generator, warm: int, n: int):
+    """One platoon run: (the drivers in their drawn order, recorded (n, 4, K) v_leader, v_follower,
+    spacing, a_follower)."""
+    K = len(drivers)
+    order = rng.permutation(K)
+    chain = [drivers[i] for i in order]
+    vl = leader_speed(rng, warm + n, warm)
+    bank = DriverBank(chain, rng, DT)
+    v = np.full(K, vl[0])
+    gap = np.array([d.s0 + 1.5 * d.theta * vl[0] for d in chain]) + 2.0
+    speed = torch.as_tensor(v)
+    spacing = torch.as_tensor(gap)
+    rel = torch.zeros(K, dtype=torch.float64)
+    bank.reset(gap, v, np.zeros(K))
+    rec = np.empty((n, 4, K))
+    for t in range(warm + n):
+        ahead = np.concatenate([[vl[t]], speed.numpy()[:-1]])
+        acc = bank.step(spacing.numpy(), speed.numpy(), rel.numpy(), rng.standard_normal((2, K)))
+        speed_next = advance_speed(speed, torch.as_tensor(acc), DT)
+        if t >= warm:
+            rec[t - warm, 0], rec[t - warm, 1], rec[t - warm, 2] = ahead, speed.numpy(), spacing.numpy()
+            rec[t - warm, 3] = (speed_next - speed).numpy() / DT  # the realised acceleration
+        if t + 1 < warm + n:
+            lead_next = torch.cat([torch.as_tensor(vl[t + 1:t + 2]), speed_next[:-1]])
+            rel, spacing = advance_gap(rel, spacing, lead_next, speed_next, DT)
+            speed = speed_next
+    return chain, rec
 
 
 def generate_platoons(gen: GeneratorConfig, cfg: PlatoonConfig) -> tuple[Dataset, pd.DataFrame]:
@@ -60,36 +101,18 @@ def generate_platoons(gen: GeneratorConfig, cfg: PlatoonConfig) -> tuple[Dataset
         raise ValueError(f"platoon runs={cfg.runs}, calibration={cfg.calibration}: need 0 <= calibration <= runs, runs >= 1")
     rng = np.random.default_rng(gen.seed)
     drivers = draw_drivers(gen, rng)
-    K = len(drivers)
     warm = int(round(30.0 / DT))
     n = int(round(cfg.seconds / DT)) + 1
     splits = np.where(rng.permutation(cfg.runs) < cfg.calibration, "calibration", "validation")
     periods = []
     for run in range(cfg.runs):
-        order = rng.permutation(K)
-        chain = [drivers[i] for i in order]
-        vl = leader_speed(rng, warm + n, warm)
-        bank = DriverBank(chain, rng, DT)
-        v = np.full(K, vl[0])
-        gap = np.array([d.s0 + 1.5 * d.theta * vl[0] for d in chain]) + 2.0
-        speed = torch.as_tensor(v)
-        spacing = torch.as_tensor(gap)
-        rel = torch.zeros(K, dtype=torch.float64)
-        bank.reset(gap, v, np.zeros(K))
-        rec = np.empty((n, 4, K))  # v_leader, v_follower, spacing, a_follower
-        for t in range(warm + n):
-            ahead = np.concatenate([[vl[t]], speed.numpy()[:-1]])
-            acc = bank.step(spacing.numpy(), speed.numpy(), rel.numpy(), rng.standard_normal((2, K)))
-            speed_next = advance_speed(speed, torch.as_tensor(acc), DT)
-            if t >= warm:
-                rec[t - warm, 0], rec[t - warm, 1], rec[t - warm, 2] = ahead, speed.numpy(), spacing.numpy()
-                rec[t - warm, 3] = (speed_next - speed).numpy() / DT  # the realised acceleration
-            if t + 1 < warm + n:
-                lead_next = torch.cat([torch.as_tensor(vl[t + 1:t + 2]), speed_next[:-1]])
-                rel, spacing = advance_gap(rel, spacing, lead_next, speed_next, DT)
-                speed = speed_next
-        if (rec[:, 2] <= 0).any():
-            raise RuntimeError(f"platoon run {run}: a synthetic driver collided; try another seed")
+        for attempt in range(MAX_ATTEMPTS):
+            chain, rec = _run(drivers, rng, warm, n)
+            if (rec[:, 2] > 0).all():
+                break
+            log.info("platoon run %d: a synthetic driver collided (attempt %d); drawing the run again", run, attempt + 1)
+        else:
+            raise RuntimeError(f"platoon run {run}: the synthetic drivers collided in {MAX_ATTEMPTS} draws; try another seed")
         pid = f"P{run + 1:03d}"
         for k, d in enumerate(chain):
             periods.append(Period(d.driver, f"{pid}-{d.driver}", str(splits[run]), rec[:, 0, k].copy(),

@@ -157,7 +157,7 @@ def _platoon_columns(frame: pd.DataFrame, source: str, row_base: int) -> bool:
     if bad.any():
         i = int(np.flatnonzero(bad.to_numpy())[0])
         raise DataError(f"{source}, column 'platoon_position', row {row_base + i}: "
-                        f"{frame['platoon_position'].iloc[i]!r} is not a whole number >= 1 "
+                        f"{frame['platoon_position'].iloc[i]} is not a whole number >= 1 "
                         "(1 = right behind the platoon's first car)")
     return True
 
