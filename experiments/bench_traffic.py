@@ -35,15 +35,16 @@ IDM_PARAMS = {"v0": 30.0, "T": 1.2, "a_max": 1.0, "b_comf": 1.5, "beta": 4.0, "s
 TARGETS = {"idm": 1_000_000, "ddpg_vrt": 200_000}
 
 
-def time_ring(policy, rings: int, vehicles: int, length: float, steps: int, dtype, repeats: int) -> tuple[float, int]:
+def time_ring(policy, rings: int, vehicles: int, length: float, steps: int, dtype, repeats: int):
+    """(best wall seconds, best CPU seconds of this process, vehicle-steps) of one batched ring rollout."""
     drivers = Drivers.uniform(policy, rings, vehicles)
     speed0, spacing0 = ring_start(drivers, length, 5.0, kick=1.0, dtype=dtype)
-    best = float("inf")
+    wall = cpu = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         simulate_ring(drivers, length, speed0, spacing0, steps)
-        best = min(best, time.perf_counter() - t0)
-    return best, rings * vehicles * (steps - 1)
+        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+    return wall, cpu, rings * vehicles * (steps - 1)
 
 
 def main() -> None:
@@ -63,13 +64,16 @@ def main() -> None:
     idm = IDMPolicy(torch.tensor([[IDM_PARAMS[k] for k in PARAM_NAMES]]))
     actor = BatchedMLP(1, 30, 100, 1, generators([0])).requires_grad_(False)
     policies = {"idm": idm, "ddpg_vrt": DDPGPolicy(actor, history=10, max_acc=3.0)}
+    print("  (wall: elapsed time; cpu: this single-threaded process's CPU time, what one core delivers when other "
+          "jobs share the machine)")
     rates = {}
     for name, policy in policies.items():
-        seconds, vsteps = time_ring(policy, args.rings, args.vehicles, args.length, steps, dtype, args.repeats)
-        rates[name] = vsteps / seconds
-        verdict = "meets" if rates[name] >= TARGETS[name] else "MISSES"
-        print(f"  {name:9s} {vsteps:>11,d} vehicle-steps in {seconds:6.2f} s = {rates[name] / 1e6:6.2f} M/s "
-              f"(target {TARGETS[name] / 1e6:g} M/s: {verdict})")
+        wall, cpu, vsteps = time_ring(policy, args.rings, args.vehicles, args.length, steps, dtype, args.repeats)
+        rates[name] = vsteps / wall
+        verdict = lambda r, n=name: "meets" if r >= TARGETS[n] else "MISSES"  # noqa: E731
+        print(f"  {name:9s} {vsteps:>11,d} vehicle-steps: wall {wall:6.2f} s = {vsteps / wall / 1e6:6.2f} M/s "
+              f"({verdict(vsteps / wall)}), cpu {cpu:6.2f} s = {vsteps / cpu / 1e6:6.2f} M/s ({verdict(vsteps / cpu)}); "
+              f"target {TARGETS[name] / 1e6:g} M/s")
     try:
         from carfollow.sumo import sumo_ring_idm
     except ImportError:

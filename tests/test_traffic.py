@@ -78,3 +78,49 @@ def test_wave_speed_of_a_known_travelling_wave():
     w = 2 * np.pi / (N * tau)
     speed = 5.0 + np.sin(w * (t[None, :] - tau * np.arange(N)[:, None]))
     assert wave_speed(speed, L, dt) == pytest.approx(5.0 - (L / N) / tau, abs=0.05)
+
+
+def test_traffic_job_writes_the_report_section(tmp_path):
+    # Two IDM "drivers" (one per style) and a results.json as a reproduce run leaves them; the
+    # job runs every stage small and writes TRAFFIC.md with its figures beside it.
+    import json
+
+    from hydra import compose, initialize_config_dir
+
+    from carfollow.config import register_configs
+    from carfollow.models.checkpoint import save_checkpoint
+    from carfollow.traffic.job import run
+    from carfollow.train import CONF_DIR
+
+    report = tmp_path / "report"
+    ckpts = {}
+    for d, p in (("D01", STABLE), ("D02", UNSTABLE)):
+        ckpts[d] = str(save_checkpoint(report / "models" / f"{d}.pt", "idm", {
+            "params": torch.tensor(p, dtype=torch.float64), "min_spacing": 0.1, "max_deceleration": 9.0}))
+    data = {"name": "synthetic", "path": str(tmp_path / "data"), "synth": {"drivers": 2, "periods": 10,
+            "calibration": 7, "seed": 3}}
+    (report / "results.json").write_text(json.dumps({
+        "profile": "test", "styles": {"D01": "conservative", "D02": "aggressive"},
+        "models": {"idm": {"kind": "idm", "checkpoints": ckpts}}, "config": {"data": data}}))
+    register_configs()
+    with initialize_config_dir(CONF_DIR, version_base="1.3"):
+        cfg = compose("traffic", overrides=[
+            f"report={report}", f"paths.root={tmp_path}", "progress=false",
+            "string_stability.speeds=[8.0]", "string_stability.duration=60", "string_stability.warmup=10",
+            "string_stability.sine_periods=[20.0]", "ring.duration=120", "ring.transient=60",
+            "mix.shares=[0.0,1.0]", "mix.densities=[60.0,95.65]", "mix.draws=1",
+            f"platoon.path={tmp_path / 'platoons'}", "platoon.runs=2", "platoon.seconds=30", "platoon.split=all"])
+    res = run(cfg, report)
+    text = (report / "TRAFFIC.md").read_text()
+    for heading in ("## String stability", "## Stop-and-go waves on the ring", "## Traffic mix", "## Platoon replay"):
+        assert heading in text
+    assert (report / "figures" / "traffic_ring_idm.png").stat().st_size > 1000
+    assert (report / "figures" / "traffic_fundamental.png").stat().st_size > 1000
+    per = res["models"]["idm"]["string_stability"]
+    assert per["D01"][0]["verdict"] == "stable" and per["D02"][0]["verdict"] == "unstable"
+    assert {r["share"] for r in res["mix"]["summary"]} == {0.0, 1.0}
+    assert set(res["platoon"]["models"]["idm"]["closed"]) == {"D01", "D02"}
+    assert json.loads((report / "traffic.json").read_text())["profile"] == "test"
+    with initialize_config_dir(CONF_DIR, version_base="1.3"):
+        with pytest.raises(Exception, match="not_a_key"):
+            compose("traffic", overrides=["ring.not_a_key=1"])

@@ -223,30 +223,41 @@ def _roll(drivers: Drivers, speed0: torch.Tensor, spacing0: torch.Tensor, T: int
         targets = [None if g.cells is None else (g.cells.reshape(-1), g.cells[g.valid] if g.valid is not None else
                                                  g.cells.reshape(-1)) for g in groups]
         whole = groups[0].cells is None
+        # Views made once (each indexing op costs about as much as an elementwise op on a few
+        # thousand vehicles): every row's three state channels, each group's window source
+        # ``(1, C, H - 1 + T, 3)``, the leader-speed rows, the acceleration rows.
+        rows = [r.unbind(0) for r in states.unbind(0)]
+        sources = [flat.permute(2, 0, 1).unsqueeze(0) if g.cells is None else None for g in groups]
+        acc_rows = accs.unbind(0)
+        # the car ahead of each vehicle: vehicle i - 1, and for vehicle 0 the leader (its speed copied
+        # in after the gather) or, on a ring, vehicle N - 1
+        ahead = torch.arange(-1, N - 1) % N
+        lead_head = lead[:, 0]
+        leader_rows = leader_tm.unbind(0) if leader is not None else None
         bar = tqdm(total=T - 1, desc=desc, unit="step", disable=not progress, leave=False, mininterval=1.0)
         for t in range(T - 1):
             row = t + H - 1
             for g, group in enumerate(groups):
                 h = int(group.policy.history)
-                window = flat[row + 1 - h:row + 1]  # (h, 3, C)
                 if whole:
-                    acc, memories[g] = group.policy.act(window.permute(2, 0, 1).unsqueeze(0), memories[g])
+                    acc, memories[g] = group.policy.act(sources[g][:, :, row + 1 - h:row + 1], memories[g])
                     acc_flat = acc[0]
                     continue
                 gather, scatter = targets[g]
                 M, P = group.cells.shape
-                window = window[..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
+                window = flat[row + 1 - h:row + 1][..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
                 acc, memories[g] = group.policy.act(window, memories[g])
                 acc_flat[scatter] = acc.reshape(-1) if group.valid is None else acc[group.valid]
             acc = acc_flat.reshape(B, N)
-            now = states[row]
-            nxt = states[row + 1]
+            now, nxt = rows[row], rows[row + 1]
             speed_next = advance_speed(now[0], acc, dt, out=nxt[0])
-            lead[:, 1:] = speed_next[:, :-1]
-            lead[:, 0] = leader_tm[t + 1] if leader is not None else speed_next[:, -1]
+            torch.index_select(speed_next, 1, ahead, out=lead)
+            if leader_rows is not None:
+                lead_head.copy_(leader_rows[t + 1])
             advance_gap(now[1], now[2], lead, speed_next, dt, out=(nxt[1], nxt[2]))
-            accs[t] = acc
-            bar.update(1)
+            acc_rows[t].copy_(acc)
+            if progress and t % 100 == 99:
+                bar.update(100)
         bar.close()
         traj = states[H - 1:].permute(1, 2, 3, 0)  # (3, B, N, T)
         real = torch.ones(B, T, dtype=torch.bool) if mask is None else torch.as_tensor(mask, dtype=torch.bool)
@@ -313,8 +324,11 @@ def ring_start(drivers: Drivers, length: float | Sequence[float], vehicle_length
         v_eq = torch.empty(B, N, dtype=dtype)
         for k, p in enumerate(drivers.policies):
             cells = drivers.index == k
-            if cells.any():
-                v_eq[cells] = equilibrium_speed(p, gap.unsqueeze(1).expand(B, N)[cells])
+            rings = cells.any(dim=1).nonzero(as_tuple=True)[0]
+            if len(rings):
+                v_ring = torch.zeros(B, dtype=dtype)
+                v_ring[rings] = equilibrium_speed(p, gap[rings]).to(dtype)
+                v_eq[cells] = v_ring.unsqueeze(1).expand(B, N)[cells]
         v = v_eq.median(dim=1).values
     else:
         v = torch.as_tensor(speed, dtype=dtype).expand(B)
