@@ -54,7 +54,7 @@ def test_string_stable_and_unstable_idm_classified():
 
 
 def test_ring_waves_form_only_for_the_unstable_idm():
-    B, N, L = 2, 22, 230.0
+    N, L = 22, 230.0
     pols = [IDMPolicy(torch.tensor([UNSTABLE])), IDMPolicy(torch.tensor([STABLE]))]
     drivers = Drivers(pols, torch.tensor([[0] * N, [1] * N]))
     speed0, spacing0 = ring_start(drivers, L, 5.0, kick=1.0)
