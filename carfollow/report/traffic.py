@@ -72,7 +72,7 @@ def platoon_table(platoon: dict) -> list[str]:
     lines = ["| model | platoons x vehicles | spacing RMSPE closed loop | open loop | speed RMSPE closed loop | open loop "
              "| collisions closed / open |", "|---|---|---|---|---|---|---|"]
     for m, r in platoon["models"].items():
-        def pooled(kind, metric):
+        def pooled(kind, metric, r=r):
             return _median([v[metric] for v in r[kind].values()])
         cc = sum(v["collisions"] for v in r["closed"].values())
         oc = sum(v["collisions"] for v in r["open"].values())
