@@ -8,6 +8,10 @@ defaults:
 
 report: reports/quick
 
+# Generated inputs (the synthetic platoons) go below the output folder, as the reproduce run's do.
+paths:
+  root: ${hydra:runtime.output_dir}
+
 hydra:
   run:
     dir: ${report}

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tqdm.auto import tqdm
@@ -358,5 +357,5 @@ def equilibrium_speed(policy: Policy, gap: torch.Tensor, hi: float = 40.0, point
     return out
 
 
-__all__: list[Any] = ["ChainRollout", "Drivers", "equilibrium_gap", "equilibrium_speed", "ring_start",
-                      "simulate_platoon", "simulate_ring"]
+__all__ = ["ChainRollout", "Drivers", "Group", "equilibrium_gap", "equilibrium_speed", "ring_start",
+           "simulate_platoon", "simulate_ring"]
