@@ -221,10 +221,8 @@ class TrafficConfig:
     ring: RingConfig = field(default_factory=RingConfig)
     mix: MixConfig = field(default_factory=MixConfig)
     platoon: PlatoonReplayConfig = field(default_factory=PlatoonReplayConfig)
-    dtype: str = "float64"
-    """Precision of the closed-loop rollouts (float32 or float64)."""
     threads: int = 1
-    """torch threads."""
+    """torch threads (the rollouts run in float64)."""
     seed: int = 0
     """Seed of the traffic mix draws."""
     progress: bool = True

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..data.dataset import DT
 from ..ledger import write_atomic
 from ..models.checkpoint import load_checkpoint, load_policy
 from ..runtime import prepare_process
@@ -85,7 +86,6 @@ def run(cfg: DictConfig, out: str | Path) -> dict:
     report = Path(cfg.report).resolve()
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
     models, results = collect_models(cfg, report)
     if results is not None:  # the calibrated drivers' data, as the reproduce run resolved it
         cfg = OmegaConf.merge(cfg, {"data": results["config"]["data"]})
@@ -104,11 +104,11 @@ def run(cfg: DictConfig, out: str | Path) -> dict:
 
     t0 = time.perf_counter()
     rc = cfg.ring
-    steps = int(round(rc.duration / 0.1)) + 1
+    steps = int(round(rc.duration / DT)) + 1
     for m, pols in policies.items():
         names = list(pols)
         drivers = Drivers([pols[d] for d in names], torch.arange(len(names)).unsqueeze(1).expand(-1, rc.vehicles).clone())
-        speed0, spacing0 = ring_start(drivers, rc.length, rc.vehicle_length, kick=rc.kick, dtype=dtype)
+        speed0, spacing0 = ring_start(drivers, rc.length, rc.vehicle_length, kick=rc.kick)
         roll = simulate_ring(drivers, rc.length, speed0, spacing0, steps, rc.vehicle_length,
                              progress=cfg.progress, desc=f"ring {m}")
         rows = ring_measures(roll, rc.transient, rc.threshold)
