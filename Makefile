@@ -26,7 +26,7 @@ data: ## Generate the default synthetic drivers into runs/data/
 	$(PY) -m data_synth --out runs/data/synthetic-d20-p100-s0 --seed 0
 
 describe: ## Table 1, styles and Figure 3 of a dataset (DATA=path, default the synthetic drivers)
-	$(PY) -m carfollow.describe $(if $(filter synthetic,$(DATA)),runs/data/synthetic-d20-p100-s0,$(DATA)) --figure runs/figure3.png
+	$(PY) -m carfollow.describe $(if $(filter synthetic,$(DATA)),runs/data/synthetic-d20-p100-s0,$(DATA)) --figure runs/figure3.png --force
 
 reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); DATA=ngsim_i80 for NGSIM
 	$(PY) -m carfollow.reproduce experiment=full data=$(DATA) $(ARGS)

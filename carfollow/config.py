@@ -68,13 +68,18 @@ class TrainConfig:
     model: Any = MISSING
     """The model group: one of ``conf/model/*.yaml``."""
     driver: str = "0"
-    """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job)."""
+    """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job).
+    An exact id wins over an index; in a dataset with numeric ids a number is only ever an id."""
     seed: int = 0
     """Seed of every random stream of the job."""
     threads: int = 1
     """torch intra-op threads (1 keeps parallel sweep jobs from oversubscribing the cores)."""
     force: bool = False
     """Redo a job whose results already exist."""
+    redo_changed: bool = False
+    """Redo, instead of refusing, a job whose folder holds results (or an interrupted run) computed
+    from other settings, data or code; a job whose inputs match is reused either way
+    (``carfollow.reproduce`` sets it)."""
     progress: bool = True
     """Show progress bars."""
     tweaks: str = ""
@@ -130,6 +135,29 @@ class ReproduceConfig:
     """Models drawn against the observed trajectories in Figure 8."""
     progress: bool = True
     """Progress bars in the calibration jobs."""
+    overwrite: bool = False
+    """Write into an output folder that holds the report of another run (other settings or
+    data); without it such a folder is refused."""
+
+
+def reject_unknown_keys(cfg, where: str = "") -> None:
+    """Every key of a typed node must be a field of its schema. Hydra's ``+key=value`` adds keys
+    even to typed nodes, where they would be silently ignored (``+model.foo=1``)."""
+    import dataclasses
+
+    from omegaconf import DictConfig, OmegaConf
+
+    schema = OmegaConf.get_type(cfg)
+    if dataclasses.is_dataclass(schema):
+        known = {f.name for f in dataclasses.fields(schema)}
+        unknown = [f"{where}{k}" for k in cfg.keys() if k not in known]
+        if unknown:
+            raise ValueError(f"unknown config key(s) {unknown}: not settings of {schema.__name__} "
+                             f"(known: {sorted(known)})")
+    for k in cfg.keys():
+        child = cfg._get_node(k)
+        if isinstance(child, DictConfig) and not child._is_missing() and not child._is_none():
+            reject_unknown_keys(child, f"{where}{k}.")
 
 
 def register_configs() -> ConfigStore:

@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="auto", choices=("auto",) + FORMATS)
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.add_argument("--figure", metavar="OUT.png", help="also write Figure 3 (speed vs gap / time gap)")
+    p.add_argument("--force", action="store_true", help="overwrite the --figure file if it exists")
     p.add_argument("--stop-speed", type=float, default=stats.STOP_SPEED,
                    help=f"speed below which a sample counts as stopped, m/s (default {stats.STOP_SPEED})")
     p.add_argument("--min-speed-time-gap", type=float, default=stats.MIN_SPEED_TIME_GAP,
@@ -151,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    if args.figure and Path(args.figure).exists() and not args.force:
+        print(f"error: {args.figure} exists; pass --force to overwrite it, or name another file", file=sys.stderr)
+        return 2
     try:
         result, ds, styles = describe(args.path, args.format, args.stop_speed, args.min_speed_time_gap)
     except (FileNotFoundError, DataError, ValueError) as e:

@@ -6,7 +6,9 @@
 
 Stages (each skipped when its output exists, so an interrupted run picks up where it stopped;
 what is derived from checkpoints, the inter-driver matrices and the adaptivity retrainings,
-records a hash of them and is redone when a model was re-fitted since):
+records a hash of them and is redone when a model was re-fitted since; every calibration job,
+matrix and retraining also records the data's content hash and the code version, and is redone
+when they changed, see :mod:`carfollow.fingerprint`):
 
 1. data: generate the synthetic drivers if missing; Table 1, k-means styles, Figure 3;
 2. calibrate: Hydra multirun sweeps of ``carfollow.train`` over models x drivers (DDPG agents of
@@ -31,14 +33,15 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
-from .config import register_configs
+from . import fingerprint as fp
+from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
-from .ledger import Stages, interrupt_on_signals, write_atomic
+from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_atomic
 from .models.checkpoint import fingerprint
 from .runtime import prepare_process
-from .train import CONF_DIR
+from .train import CONF_DIR, job_fingerprint
 
 log = logging.getLogger("carfollow.reproduce")
 
@@ -72,14 +75,42 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
     for models, drivers in ((batched, ["all"]), (per_driver, ds.drivers)):
         pending = [sweep.Job(m, d, cfg.seed) for m in models for d in drivers]
         jobs += pending
-        todo = [j for j in pending if not (j.folder(runs, cfg.data.name) / "metrics.json").exists()]
+        todo = [j for j in pending if not _job_current(cfg, j, runs)]
         if pending and not todo:
-            log.info("calibrate %s: all %d job(s) finished before; reusing", ",".join(models), len(pending))
+            log.info("calibrate %s: all %d job(s) finished before with these inputs; reusing", ",".join(models),
+                     len(pending))
         if todo:
+            # redo_changed: a job of other inputs (data, settings, code) is redone, a matching one reused
             sweep.run_sweep(sorted({j.model for j in todo}, key=list(cfg.models).index),
                             sorted({j.driver for j in todo}, key=_natural), cfg.seed, runs, cfg.data,
-                            cfg.launcher, cfg.overrides, cfg.threads, cfg.progress, extra=list(cfg.launcher_args))
+                            cfg.launcher, cfg.overrides, cfg.threads, cfg.progress,
+                            extra=[*cfg.launcher_args, "redo_changed=true"])
     return sweep.collect(jobs, runs, cfg.data.name)
+
+
+def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
+    """Whether the job finished with the inputs it would have now (its recorded fingerprint
+    matches the one of the config the sweep would give it)."""
+    path = job.folder(runs, cfg.data.name) / "metrics.json"
+    if not path.exists():
+        return False
+    overrides = [f"model={job.model}", f"driver={job.driver}", f"seed={job.seed}", *sweep.data_overrides(cfg.data),
+                 sweep.tweaks_override(cfg.overrides), *(a for a in cfg.launcher_args if not a.startswith("hydra"))]
+    changed = fp.changes(read_ledger(path, {}).get("fingerprint"), job_fingerprint(_compose_train(overrides)))
+    if changed:
+        log.info("%s: computed from other inputs, to redo (%s)", path.parent, "; ".join(changed))
+    return not changed
+
+
+def _compose_train(overrides: list[str]) -> DictConfig:
+    """The config ``carfollow.train`` composes from ``overrides``, inside or outside a Hydra app."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name="train", overrides=overrides)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config_name="train", overrides=overrides)
 
 
 def _natural(s: str):
@@ -91,15 +122,17 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     cache = out / "stages"
     cache.mkdir(parents=True, exist_ok=True)
     results = {}
+    inputs = fp.data_digest(ds.source) + " " + fp.code_version()
     for model, entry in fitted.items():
         path = cache / f"inter-{model}.npz"
-        key = fingerprint(entry["checkpoints"][d] for d in drivers) if len(drivers) > 1 else ""
+        # the models, the data they are scored on, and the code that scores them
+        key = fingerprint(entry["checkpoints"][d] for d in drivers) + " " + inputs if len(drivers) > 1 else ""
         inter = None
         if path.exists() and key:
             inter = dict(np.load(path))
             if str(inter.pop("checkpoints", "")) != key:
-                log.info("%s does not record these checkpoints (re-fitted since, or written by an older "
-                         "version): recomputing", path)
+                log.info("%s does not record these checkpoints, data and code (re-fitted since, other data, "
+                         "or another version): recomputing", path)
                 inter = None
         if inter is None and key:
             log.info("inter-driver validation of %s over %d x %d drivers", model, len(drivers), len(drivers))
@@ -184,12 +217,42 @@ def run(cfg: DictConfig, out: Path) -> dict:
         return _run(cfg, out)
 
 
-def _run(cfg: DictConfig, out: Path) -> dict:
-    from .report import write_report
+#: Keys of the pipeline's config that cannot make its report another run's.
+NOT_THE_RUN = ("paths", "threads", "progress", "launcher", "launcher_args", "overwrite", "description", "data.path",
+               "data.report_suffix", "adaptivity.workers")
+REPORT_FILES = ("REPORT.md", "results.json", "figures")
 
+
+def claim_folder(cfg: DictConfig, out: Path, data_digest: str) -> None:
+    """Refuse a folder that holds the report of another run (other settings or data) unless
+    ``overwrite=true``; then record this run as the folder's. The code version is left out: a
+    run resumed after an update is the same run (its jobs are redone where the code changed)."""
+    record = out / "stages" / "run.json"
+    mine = fp.make(fp.settings(cfg, NOT_THE_RUN), data_digest, code="")
+    present = [name for name in REPORT_FILES if (out / name).exists()]
+    changed = fp.changes(read_ledger(record, None), mine) if present else []
+    if changed and not cfg.overwrite:
+        lines = "\n  ".join(changed)
+        raise RuntimeError(f"{out} holds the report of another run ({', '.join(present)}); what differs:\n  {lines}\n"
+                           "Pass overwrite=true to replace it, or write elsewhere (paths.root=...).")
+    if changed:
+        log.warning("%s: overwriting the report of another run (overwrite=true)", out)
+    record.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(record, json.dumps(mine, indent=1))
+
+
+def _run(cfg: DictConfig, out: Path) -> dict:
     prepare_process(cfg.threads)
+    reject_unknown_keys(cfg)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    with exclusive(out / "stages" / "run"):
+        return _stages(cfg, out)
+
+
+def _stages(cfg: DictConfig, out: Path) -> dict:
+    from .report import write_report
+
     runs = out / "runs"
     stages = Stages(out / "stages" / "timings.json")
     t_start = time.perf_counter()
@@ -197,6 +260,7 @@ def _run(cfg: DictConfig, out: Path) -> dict:
     ds = stages.run("data", dataset_from_config, cfg.data)
     # every job reads exactly the same resolved data
     cfg = OmegaConf.merge(cfg, {"data": {"path": str(Path(cfg.data.path).resolve())}})
+    claim_folder(cfg, out, fp.data_digest(cfg.data.path))
     described = stages.run("describe", describe_stage, ds, out)
     styles = described["styles"]
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)

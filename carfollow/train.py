@@ -8,23 +8,28 @@ Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoi
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
 and validation RMSPE, MSE and collisions per driver) and ``config.yaml``. A job whose
 ``metrics.json`` exists is skipped unless ``force=true``; an interrupted one resumes from its
-checkpoints.
+checkpoints. Both only when the job's fingerprint (settings, data content, code version; see
+:mod:`carfollow.fingerprint`) matches the one recorded: otherwise the job refuses, naming what
+changed (``force=true`` redoes it; ``redo_changed=true`` redoes changed jobs only). The folder is
+locked while the job runs; SIGTERM/SIGHUP stop it like Ctrl-C (its fit time is recorded).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from .config import register_configs
+from . import fingerprint
+from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
-from .data.source import dataset_from_config
-from .ledger import FitClock, write_atomic
+from .data.source import data_path, dataset_from_config
+from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
 from .models import FitTask, get_kind, load_policy
 from .runtime import prepare_process
 from .sim.scoring import score_policy
@@ -40,10 +45,38 @@ def resolve_drivers(ds: Dataset, driver: str) -> list[str]:
         return ds.drivers
     if driver in ds.drivers:
         return [driver]
-    if driver.lstrip("-").isdigit() and -len(ds.drivers) <= int(driver) < len(ds.drivers):
+    numeric_ids = any(d.lstrip("-").isdigit() for d in ds.drivers)
+    # with numeric ids an index would be ambiguous (ids 1, 2, 3: is driver=1 the id or the
+    # second driver?), and a sweep over indexes would silently skip a driver: ids only
+    if (driver.lstrip("-").isdigit() and not numeric_ids
+            and -len(ds.drivers) <= int(driver) < len(ds.drivers)):
         return [ds.drivers[int(driver)]]
+    also = ("; the ids are numbers, so a number is read as an id, never as an index" if numeric_ids
+            else f" (or an index 0..{len(ds.drivers) - 1}, or 'all')")
     raise KeyError(f"{ds.source}: no driver {driver!r}; drivers are {ds.drivers[:8]}"
-                   f"{' ...' if len(ds.drivers) > 8 else ''} (or an index 0..{len(ds.drivers) - 1}, or 'all')")
+                   f"{' ...' if len(ds.drivers) > 8 else ''}{also}")
+
+
+def model_node(cfg: DictConfig) -> DictConfig:
+    """The model config with this kind's ``tweaks`` laid over it."""
+    tweaks = OmegaConf.create(cfg.tweaks or "{}")
+    if cfg.model.kind in tweaks:  # merging into the typed node rejects unknown keys
+        return OmegaConf.merge(cfg.model, tweaks[cfg.model.kind])
+    return cfg.model
+
+
+#: Keys of the train config that cannot change a job's results.
+NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "tweaks", "data.path", "data.name",
+               "data.report_suffix")
+
+
+def job_fingerprint(cfg: DictConfig) -> dict:
+    """What the job's results depend on: its settings (the model's with its tweaks), the data's
+    content and the code version. ``carfollow.reproduce`` computes it too, to know which jobs to
+    launch."""
+    own = fingerprint.settings(cfg, skip=NOT_RESULTS)
+    own["model"] = fingerprint.settings(model_node(cfg))
+    return fingerprint.make(own, fingerprint.data_digest(data_path(cfg.data)))
 
 
 def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, dict]:
@@ -59,31 +92,39 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The job, callable without Hydra's launcher (tests compose a config and call this)."""
     prepare_process(cfg.threads)
+    reject_unknown_keys(cfg)
     out_dir = Path(out_dir)
-    metrics_path = out_dir / "metrics.json"
-    if metrics_path.exists() and not cfg.force:
-        log.info("%s exists: job finished before, skipping (force=true to redo)", metrics_path)
-        return json.loads(metrics_path.read_text())
     out_dir.mkdir(parents=True, exist_ok=True)
+    with exclusive(out_dir / "job"), interrupt_on_signals():
+        return _run(cfg, out_dir)
+
+
+def _run(cfg: DictConfig, out_dir: Path) -> dict:
+    metrics_path = out_dir / "metrics.json"
+    fp = job_fingerprint(cfg)
+    force = bool(cfg.force) or fingerprint.changed_job(out_dir, fp, redo=cfg.redo_changed)
+    if metrics_path.exists() and not force:
+        log.info("%s exists: job finished before with these inputs, skipping (force=true to redo)", metrics_path)
+        return json.loads(metrics_path.read_text())
+    metrics_path.unlink(missing_ok=True)
+    write_atomic(out_dir / "fingerprint.json", json.dumps(fp, indent=1))  # what a resume must match
     config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     (out_dir / "config.yaml").write_text(config_yaml)
 
     ds = dataset_from_config(cfg.data)
     drivers = resolve_drivers(ds, cfg.driver)
-    model_node = cfg.model
-    tweaks = OmegaConf.create(cfg.tweaks or "{}")
-    if cfg.model.kind in tweaks:  # merging into the typed node rejects unknown keys
-        model_node = OmegaConf.merge(cfg.model, tweaks[cfg.model.kind])
-    model_cfg = OmegaConf.to_object(model_node)
+    model_cfg = OmegaConf.to_object(model_node(cfg))
     kind = get_kind(model_cfg.kind)
     log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min",
              model_cfg.name, model_cfg.kind, len(drivers), ds.source, len(ds.select(drivers)),
              ds.select(drivers).minutes)
     task = FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=cfg.seed, out_dir=out_dir,
-                   log_dir=out_dir / "tb", config_yaml=config_yaml, force=cfg.force, progress=cfg.progress)
+                   log_dir=out_dir / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress)
     clock_path = out_dir / "fit_time.json"
-    if cfg.force:
+    if force:  # a fresh start: no resuming from, or reusing, the old run's checkpoints
         clock_path.unlink(missing_ok=True)
+        for name in ("models", "train_state"):
+            shutil.rmtree(out_dir / name, ignore_errors=True)
     with FitClock(clock_path) as clock:
         checkpoints = kind.fit(task)
     fit_s = clock.this
@@ -95,6 +136,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
         "checkpoints": {d: str(p) for d, p in checkpoints.items()},
         "drivers": scores,
+        "fingerprint": fp,
     }
     for d, s in scores.items():
         v = s["validation"]

@@ -7,12 +7,12 @@ defaults:
   - _self_
 
 # Everything the pipeline writes (data, calibration jobs, TensorBoard logs, figures, report)
-# goes below this one folder.
+# goes below this one folder: paths.root=DIR moves all of it (Hydra's run folder follows it).
 paths:
-  root: ${hydra:runtime.output_dir}
+  root: reports/${name}${data.report_suffix}
 
 hydra:
   run:
-    dir: reports/${name}${data.report_suffix}
+    dir: ${paths.root}
   job:
     chdir: false

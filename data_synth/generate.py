@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -108,20 +110,36 @@ def generate(cfg: GeneratorConfig, progress: bool = True) -> tuple[Dataset, pd.D
 
 
 def write(cfg: GeneratorConfig, out: str | Path, force: bool = False, progress: bool = True) -> Path:
-    """Generate and write ``out/dataset.parquet`` and ``out/drivers.csv``."""
+    """Generate and write ``out/dataset.parquet``, ``out/drivers.csv`` and ``out/config.json``.
+
+    Everything is generated into a temporary folder beside ``out`` first; only a complete dataset
+    is moved into place (the whole folder renamed when ``out`` is new or empty, else, with
+    ``force``, each file replaced). An invalid setting, an error or a kill during generation
+    leaves an existing dataset as it was.
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise FileExistsError(f"{out}: folder is not empty; pass --force to overwrite")
-        for name in ("dataset.parquet", "drivers.csv", "config.json"):
-            (out / name).unlink(missing_ok=True)
-    ds, table = generate(cfg, progress=progress)
-    out.mkdir(parents=True, exist_ok=True)
-    ds.save(out / "dataset.parquet")
-    table.to_csv(out / "drivers.csv", index=False, float_format="%.6g")
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise FileExistsError(f"{out}: folder is not empty; pass --force to overwrite")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        ds, table = generate(cfg, progress=progress)
+        tmp.mkdir()
+        ds.save(tmp / "dataset.parquet")
+        table.to_csv(tmp / "drivers.csv", index=False, float_format="%.6g")
+        (tmp / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        if not out.exists():
+            os.rename(tmp, out)
+        else:  # other files of the user's folder stay; ours are replaced one by one, atomically
+            for name in ("dataset.parquet", "drivers.csv", "config.json"):
+                os.replace(tmp / name, out / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

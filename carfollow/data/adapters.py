@@ -23,11 +23,13 @@ from .validate import (
     ValidationOptions,
     check_consistency,
     check_finite,
+    check_keys,
     check_period,
     check_units,
     regular_time,
     require_columns,
     resample_uniform,
+    row_of,
 )
 
 log = logging.getLogger(__name__)
@@ -83,6 +85,7 @@ def _period_from_columns(t, cols: dict, meta: dict, options: ValidationOptions, 
     source = meta["source"]
     if not regular_time(t, options, source, row_offset):
         t, cols = resample_uniform(t, cols, options.dt)
+        row_offset = row_of(row_offset, 0)  # resampled samples sit between rows: count from the first
     p = Period(
         driver=str(meta["driver"]), period=str(meta["period"]), split=meta["split"],
         v_leader=cols["v_leader"], v_follower=cols["v_follower"], spacing=cols["spacing"],
@@ -98,10 +101,7 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
     if path.is_dir():
         path = path / "dataset.parquet" if (path / "dataset.parquet").exists() else path / "dataset.csv"
     source = str(path)
-    try:
-        frame = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{source}: the file is empty") from None
+    frame = read_table(path)
     require_columns(frame, REQUIRED_NATIVE_COLUMNS, source)
     unknown = [c for c in frame.columns if c not in NATIVE_COLUMNS]
     if unknown:
@@ -109,6 +109,7 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
     check_finite(frame, ["t", "v_leader", "v_follower", "spacing"], source, row_offset=2 if path.suffix == ".csv" else 0)
     row_base = 2 if path.suffix == ".csv" else 0  # header line + 1-based rows in a CSV editor
     has_split = "split" in frame.columns
+    check_keys(frame, ["driver", "period"] + (["split"] if has_split else []), source, row_base)
     if has_split:
         bad = ~frame["split"].isin(SPLITS)
         if bad.any():
@@ -129,12 +130,49 @@ def read_native(path: Path, options: ValidationOptions, split_seed: int = 0,
         split = g["split"].iloc[0] if has_split else ""
         meta = {"source": source, "driver": driver, "period": period, "split": split}
         periods.append(_period_from_columns(g["t"].to_numpy(dtype=float), cols, meta, options,
-                                            row_base + int(g["_row"].iloc[0])))
+                                            row_base + g["_row"].to_numpy()))
     if not has_split:
         log.info("%s: no 'split' column; drawing %.0f%% calibration per driver (seed %d)",
                  source, 100 * calibration_fraction, split_seed)
         assign_splits(periods, calibration_fraction, split_seed)
     return finish(periods, source, path.stem, options)
+
+
+#: What a file's first bytes say it is.
+MAGIC = ((b"PAR1", "Parquet"), (b"\x93NUMPY", "a NumPy .npy array"), (b"PK\x03\x04", "a zip archive (Excel?)"),
+         (b"\x89HDF", "HDF5"))
+EXPECTED = {".parquet": "Parquet", ".csv": "CSV text"}
+
+
+def sniff(path: Path) -> str:
+    """The format a file's content has, whatever its name says: one of MAGIC's, ``CSV text``,
+    ``empty`` or ``unknown binary``."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if not head:
+        return "empty"
+    for magic, what in MAGIC:
+        if head.startswith(magic):
+            return what
+    return "unknown binary" if b"\0" in head else "CSV text"
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """A native ``.parquet`` or ``.csv`` file as a frame; a file whose content is another format
+    than its name says gets an error naming both."""
+    source, real = str(path), sniff(path)
+    expected = EXPECTED.get(path.suffix, "CSV text")
+    if real == "empty":
+        raise DataError(f"{source}: the file is empty")
+    if real != expected:
+        raise DataError(f"{source}: named {path.suffix or 'without a suffix'} but its content is {real}, not "
+                        f"{expected}; rename it to the suffix of its real format, or convert it")
+    try:
+        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{source}: the file is empty") from None
+    except (ValueError, OSError, UnicodeDecodeError) as e:
+        raise DataError(f"{source}: not a readable {expected} file ({type(e).__name__}: {e})") from None
 
 
 def assign_splits(periods: list[Period], calibration_fraction: float = 0.7, seed: int = 0) -> None:

@@ -221,7 +221,9 @@ class Dataset:
         if path.suffix == ".parquet":
             frame.to_parquet(path, index=False)
         elif path.suffix == ".csv":
-            frame.to_csv(path, index=False, float_format="%.6g")
+            # no float_format: pandas writes the shortest repr that reads back to the same double,
+            # so epoch times (1.7e9 s) keep their tenths and the file loads again
+            frame.to_csv(path, index=False)
         else:
             raise ValueError(f"{path}: unknown dataset suffix {path.suffix!r}; use .parquet or .csv")
         return path

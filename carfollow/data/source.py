@@ -55,12 +55,22 @@ def trim(ds: Dataset, max_drivers: int = 0, max_periods: int = 0) -> Dataset:
     return Dataset(keep, name=ds.name, source=ds.source, dt=ds.dt, meta=dict(ds.meta))
 
 
-def dataset_from_config(cfg) -> Dataset:
-    """``cfg`` is the ``data`` group (a :class:`carfollow.config.DataConfig` or DictConfig)."""
+def data_path(cfg) -> Path:
+    """The data the ``data`` group names, generated first when it is synthetic and missing.
+    An unset ``data.path`` (``data=custom`` without one) is an error naming the key."""
+    if not str(cfg.path or "").strip():
+        raise ValueError(f"data.path is not set: data={cfg.name} needs the file or folder of your data, "
+                         f"e.g. data={cfg.name} data.path=/path/to/dataset.parquet (docs/data.md)")
     path = Path(cfg.path)
     if cfg.generate:
         s = cfg.synth
         ensure_synthetic(path, s.drivers, s.periods, s.calibration, s.seed)
+    return path
+
+
+def dataset_from_config(cfg) -> Dataset:
+    """``cfg`` is the ``data`` group (a :class:`carfollow.config.DataConfig` or DictConfig)."""
+    path = data_path(cfg)
     opts = ValidationOptions(resample=cfg.resample, check_units=cfg.check_units, consistency_tol=cfg.consistency_tol)
     ds = load_dataset(path, cfg.format, opts)
     if cfg.pooled:

@@ -62,6 +62,24 @@ def require_columns(frame: pd.DataFrame, required, source: str) -> None:
         raise DataError(f"{source}: the file holds no rows")
 
 
+def row_of(rows, i: int) -> int:
+    """The file row of sample ``i``: ``rows`` is the first sample's row (samples on consecutive
+    rows) or an array of every sample's row (the rows were reordered, e.g. sorted by time)."""
+    return int(rows[i]) if isinstance(rows, np.ndarray) else int(rows) + i
+
+
+def check_keys(frame: pd.DataFrame, columns, source: str, row_offset: int = 0) -> None:
+    """Key columns (driver, period, split) must be filled on every row: a blank one would drop
+    the row from its group without a word."""
+    for c in columns:
+        col = frame[c]
+        blank = col.isna().to_numpy() | (col.astype(str).str.strip() == "").to_numpy()
+        if blank.any():
+            i = int(np.flatnonzero(blank)[0])
+            raise DataError(f"{where(source, c, row_offset + i)}: blank {c} ({int(blank.sum())} such row(s)); "
+                            f"every row needs its {c}")
+
+
 def check_finite(frame: pd.DataFrame, columns, source: str, row_offset: int = 0) -> None:
     for c in columns:
         values = pd.to_numeric(frame[c], errors="coerce").to_numpy(dtype=float)
@@ -74,8 +92,9 @@ def check_finite(frame: pd.DataFrame, columns, source: str, row_offset: int = 0)
             )
 
 
-def regular_time(t: np.ndarray, opts: ValidationOptions, source: str, row_offset: int = 0) -> bool:
-    """True when ``t`` is on a uniform ``opts.dt`` grid; raises (or returns False to resample) otherwise."""
+def regular_time(t: np.ndarray, opts: ValidationOptions, source: str, row_offset=0) -> bool:
+    """True when ``t`` is on a uniform ``opts.dt`` grid; raises (or returns False to resample) otherwise.
+    ``row_offset``: see :func:`row_of`."""
     if len(t) < 2:
         return True
     steps = np.diff(t)
@@ -83,11 +102,19 @@ def regular_time(t: np.ndarray, opts: ValidationOptions, source: str, row_offset
     if not bad.any():
         return True
     i = int(np.flatnonzero(bad)[0])
-    if opts.resample and (steps > 0).all():
+    if (steps <= 0).any():  # no resampling can fix these: say so, whatever resample is
+        j = int(np.flatnonzero(steps <= 0)[0])
+        fix = ("resample=true is set, but resampling needs increasing times" if opts.resample
+               else "resample=true would not help")
+        raise DataError(
+            f"{where(source, 't', row_of(row_offset, j + 1))}: time {t[j + 1]:.10g} s does not come after the "
+            f"previous sample's {t[j]:.10g} s ({int((steps <= 0).sum())} such sample(s)); {fix}: remove the "
+            "duplicate rows, or give each period its own id.")
+    if opts.resample:
         log.info("%s: resampling to dt=%.3g s (steps %.3g..%.3g s)", source, opts.dt, steps.min(), steps.max())
         return False
     raise DataError(
-        f"{where(source, 't', row_offset + i + 1)}: time step {steps[i]:.4g} s where {opts.dt:g} s is "
+        f"{where(source, 't', row_of(row_offset, i + 1))}: time step {steps[i]:.4g} s where {opts.dt:g} s is "
         f"expected ({int(bad.sum())} such steps). Pass resample=true (data.resample=true) to resample "
         "linearly, or fix the data."
     )
@@ -98,8 +125,8 @@ def resample_uniform(t: np.ndarray, columns: dict[str, np.ndarray], dt: float) -
     return grid, {k: np.interp(grid, t, v) for k, v in columns.items()}
 
 
-def check_period(p: Period, opts: ValidationOptions, row_offset: int = 0) -> None:
-    """Range checks on one period; ``row_offset`` maps sample index to the source row."""
+def check_period(p: Period, opts: ValidationOptions, row_offset=0) -> None:
+    """Range checks on one period; ``row_offset`` maps sample index to the source row (:func:`row_of`)."""
     src = p.source
     if len(p) < opts.min_length:
         raise DataError(f"{src}: period {p.period!r} of driver {p.driver!r} has {len(p)} sample(s); "
@@ -108,21 +135,21 @@ def check_period(p: Period, opts: ValidationOptions, row_offset: int = 0) -> Non
         bad = ~np.isfinite(values)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataError(f"{where(src, name, row_offset + i)}: NaN or infinite value in period {p.period!r}")
+            raise DataError(f"{where(src, name, row_of(row_offset, i))}: NaN or infinite value in period {p.period!r}")
     for name, values in (("v_leader", p.v_leader), ("v_follower", p.v_follower)):
         lo, hi = SPEED_RANGE
         bad = (values < lo - 1e-6) | (values > hi)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise DataError(
-                f"{where(src, name, row_offset + i)}: speed {values[i]:.3g} m/s outside [{lo:g}, {hi:g}] "
+                f"{where(src, name, row_of(row_offset, i))}: speed {values[i]:.3g} m/s outside [{lo:g}, {hi:g}] "
                 f"in period {p.period!r} (wrong units, or a sign convention?)"
             )
     bad = p.spacing <= 0
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{where(src, 'spacing', row_offset + i)}: spacing {p.spacing[i]:.3g} m <= 0 in period "
+            f"{where(src, 'spacing', row_of(row_offset, i))}: spacing {p.spacing[i]:.3g} m <= 0 in period "
             f"{p.period!r}; spacing must be the positive net gap (bumper to bumper)"
         )
 

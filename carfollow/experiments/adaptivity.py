@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import fingerprint as fp
 from ..data.dataset import Dataset
 from ..ledger import write_atomic
 from ..models.checkpoint import fingerprint, load_checkpoint
@@ -153,13 +154,16 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     # in their trainers' states): a re-fit source means a new start.
     source_files = {Path(checkpoints[s]) for s, _ in runs} | {_source_train_state_path(Path(checkpoints[s]), s)
                                                              for s, _ in runs}
-    sources = fingerprint(sorted(source_files))
+    # and the data they retrain on, the seed, and the code (resumed states too must match these)
+    sources = " ".join([fingerprint(sorted(source_files)), fp.data_digest(ds.source), f"seed={seed}",
+                        fp.code_version()])
     if result_path.exists():
         saved = json.loads(result_path.read_text())
         if saved.get("sources") == sources and saved.get("episodes") == cfg.episodes:
             return saved
-        log.info("adaptivity: %s records other source models or another episode count (re-fitted since, "
-                 "changed settings, or an older version); training on from the saved states", result_path)
+        log.info("adaptivity: %s records other source models, data, seed, code or another episode count "
+                 "(re-fitted since, changed settings, or another version); training on from the saved states "
+                 "that match", result_path)
     out.mkdir(parents=True, exist_ok=True)
     groups = split_runs(runs, ds, cfg.workers)
     states = [_state_path(out, g) for g in groups]

@@ -74,17 +74,43 @@ def run_sweep(models: list[str], drivers: list[str], seed: int, runs: Path, data
     run_in_group(cmd, full_env)
 
 
+# Ends a sweep's process group when the process that started it dies without doing so itself
+# (kill -9 leaves no chance to clean up): it polls its parent, as getppid() changes when the
+# parent is gone, and exits on its own once the group is empty.
+WATCHDOG = """import os, signal, sys, time
+parent, group, grace = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+while os.getppid() == parent:
+    time.sleep(0.2)
+    try:
+        os.killpg(group, 0)
+    except ProcessLookupError:
+        sys.exit(0)
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    try:
+        os.killpg(group, sig)
+    except ProcessLookupError:
+        break
+    time.sleep(grace)
+"""
+
+
 def run_in_group(cmd: list[str], env: dict | None = None, grace: float = 10.0) -> None:
     """Run ``cmd`` in a process group of its own and wait for it. If the wait is interrupted
     (Ctrl-C, or SIGTERM turned into KeyboardInterrupt by the pipeline), the whole group is ended,
     not just ``cmd``: the joblib launcher's worker processes outlive a killed parent and would
-    go on training, racing a resumed run for the same checkpoints."""
+    go on training, racing a resumed run for the same checkpoints. If this process is killed
+    outright (``kill -9``), a watchdog process ends the group."""
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    watchdog = subprocess.Popen([sys.executable, "-c", WATCHDOG, str(os.getpid()), str(proc.pid), str(grace)],
+                                start_new_session=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     try:
         rc = proc.wait()
     except BaseException:
         stop_group(proc, grace)
         raise
+    finally:
+        watchdog.kill()
+        watchdog.wait()
     if rc:
         raise subprocess.CalledProcessError(rc, cmd)
 

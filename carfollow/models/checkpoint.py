@@ -30,14 +30,39 @@ def save_checkpoint(path: str | Path, kind: str, state: dict[str, Any], config_y
     return path
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: truncated, corrupt, foreign, or missing keys."""
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such checkpoint")
-    payload = torch.load(path, weights_only=True, map_location="cpu")
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - torch raises OSError, EOFError, UnicodeDecodeError, RuntimeError, ...
+        why = (str(e).strip().splitlines() or [""])[0][:160]  # torch's messages run to paragraphs
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({type(e).__name__}: {why}); delete it or "
+                              "rerun with force=true") from None
     if not isinstance(payload, dict) or "kind" not in payload or "state" not in payload:
-        raise ValueError(f"{path}: not a carfollow checkpoint (no 'kind'/'state' keys)")
+        raise CheckpointError(f"{path}: not a carfollow checkpoint (no 'kind'/'state' keys); delete it or rerun "
+                              "with force=true")
     return payload
+
+
+def require_keys(payload: dict[str, Any], keys: Iterable[str], path: str | Path = "") -> None:
+    """Each dotted key (``"network.history"``) must be in the payload; the error names the missing ones."""
+    missing = []
+    for dotted in keys:
+        node = payload
+        for part in dotted.split("."):
+            if not isinstance(node, dict) or part not in node:
+                missing.append(dotted)
+                break
+            node = node[part]
+    if missing:
+        raise CheckpointError(f"{path or '<checkpoint>'}: {payload.get('kind')!r} checkpoint lacks {missing} "
+                              "(written by another version, or not this kind's); delete it or rerun with force=true")
 
 
 def load_policy(path: str | Path):
@@ -45,7 +70,9 @@ def load_policy(path: str | Path):
     from .registry import get_kind
 
     payload = load_checkpoint(path)
-    return get_kind(payload["kind"]).load(payload)
+    kind = get_kind(payload["kind"])
+    require_keys(payload, kind.required, path)
+    return kind.load(payload)
 
 
 def fingerprint(paths: Iterable[str | Path]) -> str:

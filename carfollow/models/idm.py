@@ -156,4 +156,5 @@ def load(payload: dict) -> Policy:
                      float(state["max_deceleration"]))
 
 
-KIND = register(ModelKind("idm", IDMConfig, fit, load))
+KIND = register(ModelKind("idm", IDMConfig, fit, load,
+                          required=("state.params", "state.min_spacing", "state.max_deceleration")))

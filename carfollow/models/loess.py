@@ -235,4 +235,5 @@ def load(payload: dict) -> GridPolicy:
     return GridPolicy(s["values"], s["lower"].to(s["values"].dtype), s["upper"].to(s["values"].dtype))
 
 
-KIND = register(ModelKind("loess", LoessConfig, fit, load))
+KIND = register(ModelKind("loess", LoessConfig, fit, load,
+                          required=("state.values", "state.lower", "state.upper", "state.axes")))

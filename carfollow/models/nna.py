@@ -237,4 +237,5 @@ def load(payload: dict) -> MLPPolicy:
     return MLPPolicy(net, history, float(state["action_bound"]))
 
 
-KIND = register(ModelKind("nna", NNaConfig, fit, load))
+KIND = register(ModelKind("nna", NNaConfig, fit, load,
+                          required=("state.net", "state.history", "state.hidden", "state.action_bound")))

@@ -89,6 +89,9 @@ class ModelKind:
     """Fits every driver of the task; returns driver -> checkpoint path."""
     load: Callable[[dict], Policy]
     """Builds a ready policy (M = 1) from a checkpoint dict."""
+    required: tuple[str, ...] = ()
+    """Dotted keys ``load`` reads (``"state.params"``), checked first so that a foreign or older
+    checkpoint gets an error naming the missing ones instead of a bare KeyError."""
 
 
 KINDS: dict[str, ModelKind] = {}

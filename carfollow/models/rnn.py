@@ -239,4 +239,5 @@ def load(payload: dict) -> RNNPolicy:
     return RNNPolicy(net, float(state["action_bound"]))
 
 
-KIND = register(ModelKind("rnn", RNNConfig, fit, load))
+KIND = register(ModelKind("rnn", RNNConfig, fit, load,
+                          required=("state.net", "state.hidden", "state.action_bound")))

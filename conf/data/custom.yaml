@@ -2,6 +2,7 @@
 defaults:
   - schema
 name: custom
-path: ???
+# empty: data.path is required (a "???" here would not override the schema's synthetic path)
+path: ""
 format: auto
 report_suffix: -custom

@@ -66,6 +66,7 @@ def load(payload: dict) -> DDPGPolicy:
     return DDPGPolicy(actor, net["history"], net["max_acc"], net.get("state_scale", None) or (10.0, 1.0, 20.0))
 
 
-KIND = register(ModelKind("ddpg", DDPGConfig, fit, load))
+KIND = register(ModelKind("ddpg", DDPGConfig, fit, load,
+                          required=("network.history", "network.max_acc", "state.actor")))
 
 __all__ = ["KIND", "BatchTrainer", "DDPGConfig", "DDPGPolicy", "fit", "load"]

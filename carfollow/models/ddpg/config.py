@@ -127,6 +127,9 @@ def check_config(cfg: DDPGConfig) -> DDPGConfig:
     need(cfg.max_acc > 0, f"max_acc={cfg.max_acc} must be > 0")
     need(cfg.batch_size >= 1, f"batch_size={cfg.batch_size} must be >= 1")
     need(cfg.buffer_size >= 1, f"buffer_size={cfg.buffer_size} must be >= 1")
+    need(cfg.batch_size <= cfg.buffer_size,
+         f"batch_size={cfg.batch_size} must be <= buffer_size={cfg.buffer_size} (a minibatch is drawn from the "
+         "replay memory)")
     need(cfg.replay_start >= 0, f"replay_start={cfg.replay_start} must be >= 0")
     need(cfg.updates_per_step >= 0, f"updates_per_step={cfg.updates_per_step} must be >= 0")
     need(cfg.episodes >= 1, f"episodes={cfg.episodes} must be >= 1")

@@ -1,0 +1,158 @@
+"""What a result was computed from: settings, data content and code, in one comparable record.
+
+Every job (a ``carfollow.train`` job, the pipeline's derived stages) stores a fingerprint beside
+its results and reuses them only when a fresh fingerprint matches; otherwise the caller redoes
+the work or refuses, naming what changed (:func:`changes`).
+
+- settings: the resolved config, less the keys that cannot change a result (threads, progress,
+  force, output paths, labels); the caller names them.
+- data: a content hash of the data file, or of every file of a data folder (synthetic data
+  included: its files are what the generator wrote from its config and seed).
+- code: the package version and a hash of the package's source files (``carfollow/**/*.py``,
+  less ``carfollow/report/``, which only renders results). It needs no git: it works the same
+  from a git checkout, an editable install without ``.git`` or an installed wheel, and it sees
+  uncommitted edits, which a git revision would not.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from functools import lru_cache
+from pathlib import Path
+
+from omegaconf import DictConfig, ListConfig
+
+from . import __version__
+
+log = logging.getLogger(__name__)
+PACKAGE = Path(__file__).resolve().parent
+#: Source folders whose edits cannot change a computed result.
+RENDER_ONLY = ("report",)
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """``<version>+<first 12 hex digits of the sha1 over the package's source files>``."""
+    h = hashlib.sha1()
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE)
+        if rel.parts[0] in RENDER_ONLY or "__pycache__" in rel.parts:
+            continue
+        h.update(rel.as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return f"{__version__}+{h.hexdigest()[:12]}"
+
+
+def _files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    # hidden names are temporary files of writers (``.x.tmp-<pid>``), not data
+    return sorted(p for p in path.rglob("*") if p.is_file()
+                  and not any(part.startswith(".") for part in p.relative_to(path).parts))
+
+
+@lru_cache(maxsize=64)
+def _digest(path: str, stamp: tuple) -> str:
+    h = hashlib.sha1()
+    root = Path(path)
+    for f in _files(root):
+        h.update((f.relative_to(root).as_posix() if root.is_dir() else f.name).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def data_digest(path: str | Path) -> str:
+    """sha1 of the file's bytes, or of a folder's files (relative names and bytes, sorted);
+    ``""`` when ``path`` does not exist. Cached per process by (size, mtime) of every file."""
+    path = Path(path)
+    if not str(path) or not path.exists():
+        return ""
+    path = path.resolve()
+    stamp = tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in _files(path))
+    return _digest(str(path), stamp)
+
+
+def settings(node, skip: tuple[str, ...] = ()) -> dict:
+    """``node`` (a DictConfig) as plain, resolved values, less the dotted keys in ``skip``
+    (``"threads"``, ``"data.path"``). Keys are resolved one by one, so a skipped key may hold
+    an interpolation that cannot be resolved here (``${hydra:runtime.output_dir}``)."""
+    def plain(n, prefix: str):
+        if isinstance(n, DictConfig):
+            return {str(k): plain(n[k], f"{prefix}{k}.") for k in n.keys() if f"{prefix}{k}" not in skip}
+        if isinstance(n, ListConfig):
+            return [plain(v, prefix) for v in n]
+        if isinstance(n, dict):
+            return {str(k): plain(v, f"{prefix}{k}.") for k, v in n.items() if f"{prefix}{k}" not in skip}
+        if isinstance(n, (list, tuple)):
+            return [plain(v, prefix) for v in n]
+        return n
+
+    return json.loads(json.dumps(plain(node, ""), sort_keys=True, default=str))
+
+
+def make(settings_: dict, data: str, code: str | None = None) -> dict:
+    """The fingerprint record stored beside a result (``code``: this code's version unless given)."""
+    return {"settings": settings_, "data": data, "code": code_version() if code is None else code}
+
+
+def key(fp: dict) -> str:
+    """A short stable hash of a fingerprint, for file names and one-string comparisons."""
+    return hashlib.sha1(json.dumps(fp, sort_keys=True).encode()).hexdigest()
+
+
+def _flat(d, prefix: str = "") -> dict:
+    if not isinstance(d, dict):
+        return {prefix.rstrip("."): d}
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}": v})
+    return out
+
+
+def changes(old: dict | None, new: dict) -> list[str]:
+    """What differs between a stored fingerprint and a fresh one, one line each (empty: same)."""
+    if not old:
+        return ["no fingerprint recorded (written by an older version of carfollow)"]
+    out = []
+    a, b = _flat(old.get("settings", {})), _flat(new.get("settings", {}))
+    missing = object()
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k, missing), b.get(k, missing)
+        if va != vb:
+            out.append(f"{k}: {'(unset)' if va is missing else va!r} -> {'(unset)' if vb is missing else vb!r}")
+    if old.get("data") != new.get("data"):
+        out.append(f"data content: sha1 {str(old.get('data'))[:12] or '(none)'} -> {str(new.get('data'))[:12] or '(none)'}")
+    if old.get("code") != new.get("code"):
+        out.append(f"code version: {old.get('code')} -> {new.get('code')}")
+    return out
+
+
+def changed_job(folder: Path, fp: dict, redo: bool = False) -> bool:
+    """Whether a job folder holds results (``metrics.json``) or an interrupted run
+    (``fingerprint.json``, written when a job starts) of other inputs than ``fp``. Those are
+    refused with an error naming what changed, or, with ``redo``, logged and True returned (the
+    caller starts afresh). False when they match or the folder holds neither."""
+    from .ledger import read_ledger
+
+    folder = Path(folder)
+    metrics_path, started_path = folder / "metrics.json", folder / "fingerprint.json"
+    if metrics_path.exists():
+        what, old = "finished", (read_ledger(metrics_path, {}) or {}).get("fingerprint")
+    elif started_path.exists():
+        what, old = "started (and interrupted)", read_ledger(started_path, {})
+    else:
+        return False
+    diff = changes(old, fp)
+    if not diff:
+        return False
+    lines = "\n  ".join(diff)
+    if not redo:
+        raise RuntimeError(f"{folder}: this job was {what} with other inputs; what changed:\n  {lines}\n"
+                           "Rerun with force=true to redo it (its results are replaced), or choose another "
+                           "paths.root to keep both.")
+    log.info("%s: %s with other inputs, redoing it:\n  %s", folder, what, lines)
+    return True
