@@ -61,3 +61,20 @@ def prepare_process(threads: int) -> None:
     """``threads`` torch threads, and freed memory kept for reuse (:func:`keep_freed_memory`)."""
     set_threads(threads)
     keep_freed_memory()
+
+
+def physical_memory() -> int:
+    """Bytes of RAM of this machine; 0 when the platform does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def check_fits_memory(what: str, needed: int) -> None:
+    """Refuse a setting (``what``, e.g. ``"nna: batch_size=10**9"``) whose tensors would take more than
+    half this machine's memory, before the allocator dies without naming it."""
+    total = physical_memory()
+    if total and needed > total // 2:
+        raise ValueError(f"{what} needs about {needed / 2**30:.1f} GiB, more than half this machine's memory "
+                         f"({total / 2**30:.0f} GiB); lower it")

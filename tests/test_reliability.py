@@ -314,9 +314,12 @@ def test_appended_unknown_model_key_is_an_error(tmp_path):
         run(cfg, tmp_path / "job")
 
 
-def test_huge_batch_size_is_an_error_naming_the_key():
+def test_huge_batch_size_is_an_error_naming_the_key(tmp_path):
     with pytest.raises(ValueError, match=r"batch_size=1000000000000 must be <= buffer_size"):
         check_config(DDPGConfig(batch_size=10**12))
+    cfg, _ = job(tmp_path, "model=nna", "model.batch_size=1000000000000")
+    with pytest.raises(ValueError, match=r"batch_size=1000000000000 for 2 driver\(s\) needs about"):
+        run(cfg, tmp_path / "job")
 
 
 def test_parquet_that_is_csv_names_the_file_and_its_format(tmp_path):

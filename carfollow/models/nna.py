@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..data.dataset import Period, forward_difference
+from ..runtime import check_fits_memory
 from .batched_fit import fit_batched
 from .nets import BatchedMLP, KeepBest, generators, scale_states
 from .registry import FitTask, ModelKind, register
@@ -154,6 +155,9 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
     M, H = len(groups), int(cfg.history)
     if H < 1 or cfg.hidden < 1 or cfg.batch_size < 1 or cfg.epochs < 1 or cfg.patience < 1:
         raise ValueError("nna: history, hidden, batch_size, epochs and patience must be at least 1")
+    # one update's minibatch: indices, inputs, activations and their gradients, per driver
+    check_fits_memory(f"nna ({cfg.name}): batch_size={cfg.batch_size} for {M} driver(s)",
+                      M * cfg.batch_size * (8 + 4 * (3 * H + 3 * cfg.hidden + 4)))
     train_x, train_y, hold_x, hold_y, streams, inits = [], [], [], [], [], []
     for periods, seed in zip(groups, seeds):
         fit_p, hold_p = split_holdout(periods, cfg.holdout, np.random.default_rng(seed))
