@@ -99,6 +99,7 @@ def test_interrupted_job_refuses_to_resume_on_changed_data(tmp_path):
         run(cfg, out)
 
 
+@pytest.mark.slow
 def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path):
     """The pipeline's own idea of a job's fingerprint (composed in-process) is the one the job
     records when launched by the sweep (a subprocess)."""
@@ -276,6 +277,7 @@ def test_kill_9_of_the_pipeline_ends_its_sweep(tmp_path):
     assert not alive(worker), "the sweep's worker outlived its killed parent"
 
 
+@pytest.mark.slow
 def test_sigterm_on_train_records_the_fit_time(tmp_path):
     data = tiny_dataset(tmp_path)
     out = tmp_path / "out"
