@@ -141,6 +141,22 @@ def test_wrong_sumo_settings_are_detected(monkeypatch):
     assert np.abs(out["spacing"] - ours.spacing[0].numpy()).max() > 0.01
 
 
+def test_stepping_makes_coarser_steps_equal_too(monkeypatch):
+    """At dt = 0.5 s SUMO's default IDM stepping (0.25 s) would take two sub-steps; the export's one."""
+    sumo_required()
+    from carfollow.sumo import vtypes
+    from carfollow.sumo.replay import replay
+
+    batch = periods(n=2, T=120)
+    ours = simulate(IDMPolicy(torch.tensor([[AGGRESSIVE[k] for k in PARAM_NAMES]], dtype=torch.float64)), batch, dt=0.5)
+    assert_same(replay(batch, idm_params=AGGRESSIVE, dt=0.5), ours)
+    exported = vtypes.idm_vtype
+    monkeypatch.setattr(vtypes, "idm_vtype", lambda *a, **k: {n: v for n, v in exported(*a, **k).items()
+                                                              if n != "stepping"})
+    sumo = replay(batch, idm_params=AGGRESSIVE, dt=0.5)
+    assert np.abs(sumo["spacing"] - ours.spacing[0].numpy()).max() > 0.05
+
+
 def test_sumo_zeroes_creeping_speeds_below_its_threshold():
     """A documented difference (docs/sumo.md): SUMO sets a new speed under 1e-4 dt m/s to 0
     (MSVehicle's NUMERICAL_EPS_SPEED), so its IDM never creeps off from rest when Eq. 1 gives less."""
