@@ -55,6 +55,9 @@ bench-idm: ## Time of one driver's full IDM GA calibration (12 runs)
 
 bench: bench-ddpg bench-ddpg-rt bench-update bench-idm ## All benchmarks
 
+sumo-agreement: ## SUMO vs the package's simulator: largest trajectory differences (needs make setup-sumo)
+	$(PY) experiments/sumo_agreement.py
+
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
 
@@ -62,4 +65,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench setup-sumo test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench lint clean
+.PHONY: help setup setup-bench setup-sumo test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench sumo-agreement lint clean
