@@ -54,6 +54,17 @@ def test_vtype_rejects_bad_parameters_and_steps():
     assert sumo_options(0.1) == ["--step-length", "0.1", "--step-method.ballistic", "true"]
 
 
+def test_replay_rejects_bad_requests_before_starting_sumo(tmp_path):
+    from carfollow.sumo.replay import replay
+
+    (tmp_path / "mine.xml").write_text("<additional/>")
+    with pytest.raises(FileExistsError, match="not empty"):
+        replay(periods(n=1, T=20), idm_params=AGGRESSIVE, folder=tmp_path)
+    assert (tmp_path / "mine.xml").read_text() == "<additional/>"
+    with pytest.raises(ValueError, match="exactly one"):
+        replay(periods(n=1, T=20))
+
+
 def test_archetype_is_the_median_of_its_drivers(tmp_path):
     drivers = {"a": AGGRESSIVE, "b": {**AGGRESSIVE, "T": 0.5, "v0": 41.7}, "c": {**AGGRESSIVE, "T": 1.1},
                "d": CONSERVATIVE}

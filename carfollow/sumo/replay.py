@@ -31,6 +31,7 @@ def replay(batch: PeriodBatch, idm_params=None, policy: Policy | None = None, dt
     """Simulate every period of ``batch`` (``(P, T)``) in SUMO; exactly one of ``idm_params``
     (SUMO's IDM with these package parameters) or ``policy`` (a package policy through libsumo).
 
+    ``folder``: keep the generated network, vType and route files there (an empty or new folder).
     Returns ``speed``, ``spacing`` (bumper-to-bumper gap) and ``rel_speed`` of the followers,
     ``(P, T)`` float64, NaN past each period's end; step 0 is the observed initial state.
     """
@@ -50,11 +51,11 @@ def replay(batch: PeriodBatch, idm_params=None, policy: Policy | None = None, dt
     travelled = np.cumsum(np.maximum(v_leader, 0.0), axis=1)[:, -1] * dt
     road = float(np.max(leader_start + travelled)) + 2 * MARGIN
     with tempfile.TemporaryDirectory() as tmp:
+        if folder is not None and Path(folder).exists() and any(Path(folder).iterdir()):
+            raise FileExistsError(f"{folder}: not empty; replay writes its SUMO files into an empty or new folder")
         folder = Path(folder) if folder is not None else Path(tmp)
         net = straight_road(folder, road, P)
         types = folder / "vtypes.xml"
-        if types.exists():
-            types.unlink()  # our own scratch file from a previous replay into this folder
         follower = "carfollow_idm" if idm_params is not None else "carfollow_policy"
         params = params_dict(idm_params if idm_params is not None else _carrier_params())
         write_vtypes(types, {follower: params}, dt, max_deceleration)
