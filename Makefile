@@ -67,6 +67,9 @@ slurm-up: ## Start a one-node SLURM cluster here (root, Debian 12; installs slur
 slurm-down: ## Stop the one-node SLURM cluster of `make slurm-up`
 	tools/slurm-cluster.sh stop
 
+sumo-agreement: ## SUMO vs the package's simulator: largest trajectory differences (needs make setup-sumo)
+	$(PY) experiments/sumo_agreement.py
+
 lint: ## ruff
 	$(PY) -m ruff check carfollow data_synth experiments tests
 
@@ -74,4 +77,4 @@ clean: ## Remove caches (never runs/ or your data)
 	rm -rf .pytest_cache .ruff_cache build dist *.egg-info
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
-.PHONY: help setup setup-bench setup-sumo test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench-traffic bench traffic slurm-up slurm-down lint clean
+.PHONY: help setup setup-bench setup-sumo test data describe reproduce reproduce-quick tensorboard bench-ddpg bench-ddpg-rt bench-update bench-idm bench-traffic bench traffic slurm-up slurm-down sumo-agreement lint clean

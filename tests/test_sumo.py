@@ -54,6 +54,17 @@ def test_vtype_rejects_bad_parameters_and_steps():
     assert sumo_options(0.1) == ["--step-length", "0.1", "--step-method.ballistic", "true"]
 
 
+def test_replay_rejects_bad_requests_before_starting_sumo(tmp_path):
+    from carfollow.sumo.replay import replay
+
+    (tmp_path / "mine.xml").write_text("<additional/>")
+    with pytest.raises(FileExistsError, match="not empty"):
+        replay(periods(n=1, T=20), idm_params=AGGRESSIVE, folder=tmp_path)
+    assert (tmp_path / "mine.xml").read_text() == "<additional/>"
+    with pytest.raises(ValueError, match="exactly one"):
+        replay(periods(n=1, T=20))
+
+
 def test_archetype_is_the_median_of_its_drivers(tmp_path):
     drivers = {"a": AGGRESSIVE, "b": {**AGGRESSIVE, "T": 0.5, "v0": 41.7}, "c": {**AGGRESSIVE, "T": 1.1},
                "d": CONSERVATIVE}
@@ -139,6 +150,22 @@ def test_wrong_sumo_settings_are_detected(monkeypatch):
     monkeypatch.setattr(session, "sumo_options", lambda dt: ["--step-length", repr(dt)])
     out = replay(batch, idm_params=AGGRESSIVE)
     assert np.abs(out["spacing"] - ours.spacing[0].numpy()).max() > 0.01
+
+
+def test_stepping_makes_coarser_steps_equal_too(monkeypatch):
+    """At dt = 0.5 s SUMO's default IDM stepping (0.25 s) would take two sub-steps; the export's one."""
+    sumo_required()
+    from carfollow.sumo import vtypes
+    from carfollow.sumo.replay import replay
+
+    batch = periods(n=2, T=120)
+    ours = simulate(IDMPolicy(torch.tensor([[AGGRESSIVE[k] for k in PARAM_NAMES]], dtype=torch.float64)), batch, dt=0.5)
+    assert_same(replay(batch, idm_params=AGGRESSIVE, dt=0.5), ours)
+    exported = vtypes.idm_vtype
+    monkeypatch.setattr(vtypes, "idm_vtype", lambda *a, **k: {n: v for n, v in exported(*a, **k).items()
+                                                              if n != "stepping"})
+    sumo = replay(batch, idm_params=AGGRESSIVE, dt=0.5)
+    assert np.abs(sumo["spacing"] - ours.spacing[0].numpy()).max() > 0.05
 
 
 def test_sumo_zeroes_creeping_speeds_below_its_threshold():
