@@ -113,8 +113,11 @@ def run(cfg: DictConfig, out: str | Path) -> dict:
                              progress=cfg.progress, desc=f"ring {m}")
         rows = ring_measures(roll, rc.transient, rc.threshold)
         res["models"][m]["ring"] = {d: r for d, r in zip(names, rows)}
-        time_space_figure(roll, 0, figures / f"traffic_ring_{m}.png",
-                          title=f"{m}, driver {names[0]}: {rc.vehicles} vehicles on {rc.length:g} m")
+        # the ring that oscillates most: waves, where any driver's model makes them
+        amps = [r["amplitude"] if r["amplitude"] == r["amplitude"] else -1.0 for r in rows]
+        k = max(range(len(rows)), key=amps.__getitem__)
+        time_space_figure(roll, k, figures / f"traffic_ring_{m}.png",
+                          title=f"{m}, driver {names[k]} (largest amplitude): {rc.vehicles} vehicles on {rc.length:g} m")
     timings["ring"] = time.perf_counter() - t0
 
     styles = _styles(cfg, results)
