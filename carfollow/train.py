@@ -7,8 +7,8 @@
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
 and validation RMSPE, MSE and collisions per driver; ``slurm_job_id`` under SLURM) and
-``config.yaml``. A job whose ``metrics.json`` exists is skipped unless ``force=true``; an interrupted one resumes from its
-checkpoints.
+``config.yaml``. A job whose ``metrics.json`` exists is skipped unless ``force=true``; an
+interrupted one resumes from its checkpoints.
 """
 
 from __future__ import annotations
