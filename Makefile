@@ -4,6 +4,9 @@ PY ?= .venv/bin/python
 export OMP_NUM_THREADS ?= 1
 DATA ?= synthetic
 ARGS ?=
+SEEDS ?=
+# SEEDS=3 -> seeds=[0,1,2] (a profile's own seeds when unset)
+SEED_ARG = $(if $(SEEDS),seeds=[$(shell seq -s, 0 $$(($(SEEDS) - 1)))])
 LOGDIR ?= reports
 
 .DEFAULT_GOAL := help
@@ -28,11 +31,11 @@ data: ## Generate the default synthetic drivers into runs/data/
 describe: ## Table 1, styles and Figure 3 of a dataset (DATA=path, default the synthetic drivers)
 	$(PY) -m carfollow.describe $(if $(filter synthetic,$(DATA)),runs/data/synthetic-d20-p100-s0,$(DATA)) --figure runs/figure3.png
 
-reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); DATA=ngsim_i80 for NGSIM
-	$(PY) -m carfollow.reproduce experiment=full data=$(DATA) $(ARGS)
+reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); DATA=ngsim_i80 for NGSIM, SEEDS=3 for seeds 0-2
+	$(PY) -m carfollow.reproduce experiment=full data=$(DATA) $(SEED_ARG) $(ARGS)
 
-reproduce-quick: ## Every stage of the paper, small, in under 15 minutes on 2 cores
-	$(PY) -m carfollow.reproduce experiment=quick data=$(DATA) $(ARGS)
+reproduce-quick: ## Every stage of the paper, small (3 seeds), in under 15 minutes on 2 cores
+	$(PY) -m carfollow.reproduce experiment=quick data=$(DATA) $(SEED_ARG) $(ARGS)
 
 tensorboard: ## TensorBoard of every reproduce run (LOGDIR=runs for jobs started by hand)
 	$(PY) -m tensorboard.main --logdir $(LOGDIR)

@@ -10,7 +10,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
+
+from .models.selection import DEFAULT_HOLDOUT
 
 
 @dataclass
@@ -71,6 +73,17 @@ class TrainConfig:
     """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job)."""
     seed: int = 0
     """Seed of every random stream of the job."""
+    seeds: list[int] = field(default_factory=list)
+    """Several seeds trained by this one job (DDPG: drivers x seeds agents in one lockstep trainer;
+    NNa/RNN: one batch), each seed's results bitwise (NNa/RNN: to float rounding) those of a job
+    with ``seed=<s>``; written to ``seed-<s>/`` below the job folder ``seeds-<a>-<b>...``. Empty
+    (default): the single seed ``seed``."""
+    selection_holdout: float = DEFAULT_HOLDOUT
+    """The selection protocol: this share of every driver's calibration periods (the last ones in
+    data order, at least one) is held out; every kind that selects or stops early (DDPG episode
+    choice, NNa/RNN early stopping, IDM's best of several GA runs) trains on the rest and chooses
+    on it, the validation periods never. 0: no slice (DDPG then needs model.selection=paper,
+    calibration or last; NNa/RNN train exactly ``epochs``). See docs/deviations.md item 27."""
     threads: int = 1
     """torch intra-op threads (1 keeps parallel sweep jobs from oversubscribing the cores)."""
     force: bool = False
@@ -121,8 +134,16 @@ class ReproduceConfig:
     """Further overrides for the calibration sweeps, e.g. ``[hydra.launcher.partition=cpu]``."""
     threads: int = 1
     """torch threads per calibration job."""
-    seed: int = 0
-    """Seed of every job."""
+    seeds: list[int] = field(default_factory=lambda: [0])
+    """Seeds every seeded model is calibrated with (``make reproduce SEEDS=3`` = ``[0, 1, 2]``); the
+    first seed's models feed the adaptivity experiment and the report's single-seed keys.
+    Seed-free fits (Loess) run once and serve every seed."""
+    seed_jobs: bool = False
+    """One calibration job per seed also for the kinds that batch seeds in one process (DDPG, NNa,
+    RNN): for a cluster launcher (``launcher=slurm``), where separate jobs run in parallel."""
+    selection_holdout: float = DEFAULT_HOLDOUT
+    """Share of each driver's calibration periods held out as the one selection slice of every
+    kind (passed to every job as ``selection_holdout``; see ``TrainConfig.selection_holdout``)."""
     adaptivity: AdaptivityConfig = field(default_factory=AdaptivityConfig)
     figure6_model: str = "ddpg_s"
     """Model whose training curves make Figure 6."""
@@ -132,11 +153,19 @@ class ReproduceConfig:
     """Progress bars in the calibration jobs."""
 
 
+def seed_folder(seed, seeds=()) -> str:
+    """A job's folder name for its seeds: ``seed-<s>`` for one, ``seeds-<a>-<b>...`` for several
+    (the resolver ``${seed_folder:${seed},${seeds}}`` in conf/train.yaml)."""
+    seeds = [int(s) for s in (seeds or [seed])]
+    return f"seed-{seeds[0]}" if len(seeds) == 1 else "seeds-" + "-".join(map(str, seeds))
+
+
 def register_configs() -> ConfigStore:
     """Store the schemas: ``train_schema``, ``data/schema`` and ``model/<kind>_schema``."""
     from .models import KINDS, load_all
 
     load_all()
+    OmegaConf.register_new_resolver("seed_folder", seed_folder, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="reproduce_schema", node=ReproduceConfig)

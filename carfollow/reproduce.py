@@ -36,6 +36,7 @@ from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
 from .ledger import Stages, interrupt_on_signals, write_atomic
+from .models import get_kind
 from .models.checkpoint import fingerprint
 from .runtime import prepare_process
 from .train import CONF_DIR
@@ -64,22 +65,44 @@ def describe_stage(ds: Dataset, out: Path) -> dict:
 
 
 def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
-    """Two sweeps: the kinds fitted per driver (one job each) and the kinds that batch all drivers
-    in one job; each sweep spans several models. Returns sweep.collect()'s dict."""
-    per_driver = [m for m in cfg.models if model_kind(m) in cfg.job_per_driver]
-    batched = [m for m in cfg.models if m not in per_driver]
+    """Sweeps of calibration jobs: the kinds fitted per driver (one job per driver and seed) and
+    the kinds that batch all drivers in one job (``driver=all``; DDPG, NNa and RNN also batch the
+    seeds, ``seeds=[...]``, unless ``seed_jobs``); seed-free kinds (Loess) run for the first seed
+    only and serve every seed. Each sweep spans several models. Returns sweep.collect()'s dict
+    with every seed of ``cfg.seeds`` under ``per_seed``."""
+    seeds = [int(s) for s in cfg.seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds={seeds}: give at least one seed, each once")
+    sweeps: dict[tuple, list[str]] = {}  # (per driver, seeds, together) -> models
+    for m in cfg.models:
+        kind = get_kind(model_kind(m))
+        own = tuple(seeds) if kind.uses_seed else (seeds[0],)
+        together = kind.fit_many is not None and not cfg.seed_jobs and len(own) > 1
+        sweeps.setdefault((kind.kind in cfg.job_per_driver, own, together), []).append(m)
     jobs = []
-    for models, drivers in ((batched, ["all"]), (per_driver, ds.drivers)):
-        pending = [sweep.Job(m, d, cfg.seed) for m in models for d in drivers]
+    for (per_driver, own, together), models in sweeps.items():
+        drivers = ds.drivers if per_driver else ["all"]
+        pending = [sweep.Job(m, d, own if together else (s,)) for m in models for d in drivers
+                   for s in ((None,) if together else own)]
         jobs += pending
         todo = [j for j in pending if not (j.folder(runs, cfg.data.name) / "metrics.json").exists()]
         if pending and not todo:
             log.info("calibrate %s: all %d job(s) finished before; reusing", ",".join(models), len(pending))
         if todo:
             sweep.run_sweep(sorted({j.model for j in todo}, key=list(cfg.models).index),
-                            sorted({j.driver for j in todo}, key=_natural), cfg.seed, runs, cfg.data,
-                            cfg.launcher, cfg.overrides, cfg.threads, cfg.progress, extra=list(cfg.launcher_args))
-    return sweep.collect(jobs, runs, cfg.data.name)
+                            sorted({j.driver for j in todo}, key=_natural),
+                            sorted({s for j in todo for s in j.seeds}, key=seeds.index), runs, cfg.data,
+                            cfg.launcher, cfg.overrides, cfg.threads, cfg.progress, extra=list(cfg.launcher_args),
+                            together=together, selection_holdout=cfg.selection_holdout)
+    fitted = sweep.collect(jobs, runs, cfg.data.name)
+    for entry in fitted.values():
+        have = entry["per_seed"]
+        first = have[min(have, key=seeds.index)]
+        # a seed-free fit (one job, the first seed) is every seed's
+        entry["per_seed"] = {s: have.get(s, first) for s in seeds}
+        entry["drivers"], entry["checkpoints"] = entry["per_seed"][seeds[0]]["drivers"], \
+            entry["per_seed"][seeds[0]]["checkpoints"]
+    return fitted
 
 
 def _natural(s: str):
@@ -87,75 +110,98 @@ def _natural(s: str):
 
 
 def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str]) -> dict:
-    drivers = ds.drivers
+    """Per model and seed: intra-driver scores (from the jobs), inter-driver matrices, Table 4,
+    DDPG selection rules. The model's top-level keys are its first seed's; ``per_seed`` holds
+    every seed's (``{"<seed>": {intra, calibration, checkpoints, inter, selection}}``)."""
     cache = out / "stages"
     cache.mkdir(parents=True, exist_ok=True)
     results = {}
     for model, entry in fitted.items():
-        path = cache / f"inter-{model}.npz"
-        key = fingerprint(entry["checkpoints"][d] for d in drivers) if len(drivers) > 1 else ""
-        inter = None
-        if path.exists() and key:
-            inter = dict(np.load(path))
-            if str(inter.pop("checkpoints", "")) != key:
-                log.info("%s does not record these checkpoints (re-fitted since, or written by an older "
-                         "version): recomputing", path)
-                inter = None
-        if inter is None and key:
-            log.info("inter-driver validation of %s over %d x %d drivers", model, len(drivers), len(drivers))
-            inter = validation.inter_driver(ds, entry["checkpoints"], drivers)
-            np.savez(path, checkpoints=np.array(key), **inter)
-        per_driver = entry["drivers"]
-        res = {
-            "kind": entry["kind"],
-            "fit_seconds": entry["fit_seconds"],
-            "intra": {d: per_driver[d]["validation"] for d in drivers if d in per_driver},
-            "calibration": {d: per_driver[d]["calibration"] for d in drivers if d in per_driver},
-            "intra_mean": {},
-            "checkpoints": entry["checkpoints"],
-        }
-        for metric in ("spacing_rmspe", "speed_rmspe"):
-            mean, std = validation.intra_summary(per_driver, metric)
-            res["intra_mean"][metric] = {"mean": mean, "std": std}
-        res["collisions"] = {"validation": int(sum(s["collisions"] for s in res["intra"].values())),
-                             "validation_periods": int(sum(s["periods"] for s in res["intra"].values()))}
-        if inter is not None:
-            res["inter"] = {"drivers": drivers, "spacing_rmspe": inter["spacing_rmspe"].tolist(),
-                            "speed_rmspe": inter["speed_rmspe"].tolist(),
-                            "collisions": inter["collisions"].tolist()}
-            res["inter_mean"] = {}
-            for metric in ("spacing_rmspe", "speed_rmspe"):
-                mean, std = validation.inter_summary(inter[metric])
-                res["inter_mean"][metric] = {"mean": mean, "std": std}
-            off = ~np.eye(len(drivers), dtype=bool)
-            res["collisions"]["inter"] = int(inter["collisions"][off].sum())
-            res["collisions"]["inter_periods"] = int(inter["periods"][off].sum())
-            if len(set(styles.values())) == 2:
-                res["table4"] = validation.table4(inter["spacing_rmspe"], drivers, styles)
-        if entry["kind"] == "ddpg":
-            res["selection"] = selection_rules(entry["checkpoints"])
+        per_seed, by_checkpoints = {}, {}
+        for seed, one in entry["per_seed"].items():
+            key = json.dumps(one["checkpoints"], sort_keys=True)
+            if key not in by_checkpoints:  # a seed-free fit serves every seed: scored once
+                name = f"inter-{model}.npz" if not per_seed else f"inter-{model}-seed-{seed}.npz"
+                by_checkpoints[key] = _validate_one(ds, entry["kind"], one, cache / name, styles)
+            per_seed[seed] = by_checkpoints[key]
+        first = per_seed[next(iter(per_seed))]
+        res = {"kind": entry["kind"], "fit_seconds": entry["fit_seconds"], **first,
+               "per_seed": {str(s): {k: r[k] for k in PER_SEED_KEYS if k in r} for s, r in per_seed.items()}}
         results[model] = res
     return results
 
 
+#: What ``results["models"][m]["per_seed"][seed]`` holds (the contract the report's intervals read).
+PER_SEED_KEYS = ("intra", "calibration", "checkpoints", "inter", "selection")
+
+
+def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[str, str]) -> dict:
+    """One seed of one model: what validate_stage reports for it."""
+    drivers = ds.drivers
+    key = fingerprint(entry["checkpoints"][d] for d in drivers) if len(drivers) > 1 else ""
+    inter = None
+    if path.exists() and key:
+        inter = dict(np.load(path))
+        if str(inter.pop("checkpoints", "")) != key:
+            log.info("%s does not record these checkpoints (re-fitted since, or written by an older "
+                     "version): recomputing", path)
+            inter = None
+    if inter is None and key:
+        log.info("inter-driver validation of %s over %d x %d drivers", path.stem, len(drivers), len(drivers))
+        inter = validation.inter_driver(ds, entry["checkpoints"], drivers)
+        np.savez(path, checkpoints=np.array(key), **inter)
+    per_driver = entry["drivers"]
+    res = {
+        "intra": {d: per_driver[d]["validation"] for d in drivers if d in per_driver},
+        "calibration": {d: per_driver[d]["calibration"] for d in drivers if d in per_driver},
+        "intra_mean": {},
+        "checkpoints": entry["checkpoints"],
+    }
+    for metric in ("spacing_rmspe", "speed_rmspe"):
+        mean, std = validation.intra_summary(per_driver, metric)
+        res["intra_mean"][metric] = {"mean": mean, "std": std}
+    res["collisions"] = {"validation": int(sum(s["collisions"] for s in res["intra"].values())),
+                         "validation_periods": int(sum(s["periods"] for s in res["intra"].values()))}
+    if inter is not None:
+        res["inter"] = {"drivers": drivers, "spacing_rmspe": inter["spacing_rmspe"].tolist(),
+                        "speed_rmspe": inter["speed_rmspe"].tolist(),
+                        "collisions": inter["collisions"].tolist()}
+        res["inter_mean"] = {}
+        for metric in ("spacing_rmspe", "speed_rmspe"):
+            mean, std = validation.inter_summary(inter[metric])
+            res["inter_mean"][metric] = {"mean": mean, "std": std}
+        off = ~np.eye(len(drivers), dtype=bool)
+        res["collisions"]["inter"] = int(inter["collisions"][off].sum())
+        res["collisions"]["inter_periods"] = int(inter["periods"][off].sum())
+        if len(set(styles.values())) == 2:
+            res["table4"] = validation.table4(inter["spacing_rmspe"], drivers, styles)
+    if kind == "ddpg":
+        res["selection"] = selection_rules(entry["checkpoints"])
+    return res
+
+
 def selection_rules(checkpoints: dict[str, str]) -> dict[str, dict]:
-    """For each DDPG model-selection rule, the mean over drivers of the validation error of the
-    episode it picks (read from the training history in each policy checkpoint)."""
+    """For each DDPG model-selection rule, the validation error of the episode it picks per driver
+    (``drivers``: {driver: {episode, spacing_rmspe, speed_rmspe}}) and its mean over drivers (read
+    from the training history in each policy checkpoint: every rule is tracked in the same run)."""
     from .models import load_checkpoint
 
-    per_rule: dict[str, list[dict]] = {}
+    per_rule: dict[str, dict[str, dict]] = {}
     kept_rule = None
-    for path in checkpoints.values():
+    for driver, path in checkpoints.items():
         payload = load_checkpoint(path)
         history, sel = payload["history"], payload["selection"]
         kept_rule = sel["rule"]
         for rule, ep in sel["choices"].items():
             if ep and "validation" in history[ep - 1]:
-                per_rule.setdefault(rule, []).append({"episode": ep, **history[ep - 1]["validation"]})
+                v = history[ep - 1]["validation"]
+                per_rule.setdefault(rule, {})[driver] = {"episode": ep, "spacing_rmspe": v["spacing_rmspe"],
+                                                         "speed_rmspe": v["speed_rmspe"]}
     out = {}
     for rule, rows in per_rule.items():
-        out[rule] = {k: float(np.mean([r[k] for r in rows])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
+        out[rule] = {k: float(np.mean([r[k] for r in rows.values()])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
         out[rule]["kept"] = rule == kept_rule
+        out[rule]["drivers"] = rows
     return out
 
 
@@ -203,14 +249,16 @@ def _run(cfg: DictConfig, out: Path) -> dict:
     models = stages.run("validate", validate_stage, ds, fitted, out, styles)
     adapt = None
     if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
+        # on the first seed's agents (fitted[...]["checkpoints"]), drawn and retrained with it
         adapt = stages.run("adapt", adaptivity.run_adaptivity, ds, fitted[cfg.adaptivity.model],
-                           cfg.adaptivity, cfg.seed, out / "stages" / "adaptivity", runs / "tensorboard-adaptivity",
+                           cfg.adaptivity, cfg.seeds[0], out / "stages" / "adaptivity", runs / "tensorboard-adaptivity",
                            threads=cfg.threads, progress=cfg.progress)
     results = {
         "profile": cfg.name, "description": cfg.description, "data": {
             "name": cfg.data.name, "source": ds.source, "n_drivers": described["n_drivers"],
             "n_periods": described["n_periods"], "minutes": described["minutes"]},
         "table1": described["table1"], "styles": styles, "ari": described.get("ari"),
+        "seeds": [int(x) for x in cfg.seeds], "selection_holdout": float(cfg.selection_holdout),
         "models": models, "adaptivity": adapt,
         "config": OmegaConf.to_container(cfg, resolve=True), "versions": versions(),
     }

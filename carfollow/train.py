@@ -3,12 +3,14 @@
     python -m carfollow.train model=ddpg_vrt driver=3
     python -m carfollow.train model=idm driver=all
     python -m carfollow.train -m model=ddpg_s,ddpg_v driver=0,1,2 seed=0,1 hydra/launcher=local
+    python -m carfollow.train model=ddpg_v driver=all seeds=[0,1,2]   # 3 seeds in one process
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
 and validation RMSPE, MSE and collisions per driver) and ``config.yaml``. A job whose
 ``metrics.json`` exists is skipped unless ``force=true``; an interrupted one resumes from its
-checkpoints.
+checkpoints. A job of several ``seeds`` (folder ``seeds-0-1-2``) writes each seed's ``models/``,
+``tb/`` and ``metrics.json`` to ``seed-<s>/`` inside it, and a ``metrics.json`` of all of them.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from .config import register_configs
+from .config import register_configs, seed_folder
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .ledger import FitClock, write_atomic
@@ -56,8 +58,22 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
     return scores
 
 
+def job_seeds(cfg: DictConfig) -> list[int]:
+    """The job's seeds: ``seeds`` when given, else ``[seed]``."""
+    seeds = [int(s) for s in (cfg.get("seeds") or [cfg.seed])]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds={seeds}: a seed is listed twice")
+    return seeds
+
+
+def seed_dirs(out_dir: Path, seeds: list[int]) -> dict[int, Path]:
+    """Where each seed's results go: the job folder itself for one seed, else ``seed-<s>/`` in it."""
+    return {seeds[0]: out_dir} if len(seeds) == 1 else {s: out_dir / seed_folder(s) for s in seeds}
+
+
 def run(cfg: DictConfig, out_dir: Path) -> dict:
-    """The job, callable without Hydra's launcher (tests compose a config and call this)."""
+    """The job, callable without Hydra's launcher (tests compose a config and call this). With
+    several ``seeds`` it returns ``{"seeds": [...], "per_seed": {"<s>": <a one-seed result>}}``."""
     prepare_process(cfg.threads)
     out_dir = Path(out_dir)
     metrics_path = out_dir / "metrics.json"
@@ -70,39 +86,60 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
 
     ds = dataset_from_config(cfg.data)
     drivers = resolve_drivers(ds, cfg.driver)
+    seeds = job_seeds(cfg)
+    folders = seed_dirs(out_dir, seeds)
     model_node = cfg.model
     tweaks = OmegaConf.create(cfg.tweaks or "{}")
     if cfg.model.kind in tweaks:  # merging into the typed node rejects unknown keys
         model_node = OmegaConf.merge(cfg.model, tweaks[cfg.model.kind])
     model_cfg = OmegaConf.to_object(model_node)
     kind = get_kind(model_cfg.kind)
-    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min",
+    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min%s",
              model_cfg.name, model_cfg.kind, len(drivers), ds.source, len(ds.select(drivers)),
-             ds.select(drivers).minutes)
-    task = FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=cfg.seed, out_dir=out_dir,
-                   log_dir=out_dir / "tb", config_yaml=config_yaml, force=cfg.force, progress=cfg.progress)
+             ds.select(drivers).minutes, f", seeds {seeds}" if len(seeds) > 1 else "")
+    tasks = [FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=s, out_dir=folders[s],
+                     log_dir=folders[s] / "tb", config_yaml=config_yaml, force=cfg.force, progress=cfg.progress,
+                     selection_holdout=float(cfg.selection_holdout)) for s in seeds]
     clock_path = out_dir / "fit_time.json"
     if cfg.force:
         clock_path.unlink(missing_ok=True)
     with FitClock(clock_path) as clock:
-        checkpoints = kind.fit(task)
+        fitted = kind.fit_tasks(tasks, out_dir)
     fit_s = clock.this
-    scores = score_checkpoints(ds, checkpoints)
-    result = {
-        "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
-        "seed": cfg.seed, "fit_seconds": fit_s,
-        # with the invocations an interruption cut short (including work they lost)
-        "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
-        "checkpoints": {d: str(p) for d, p in checkpoints.items()},
-        "drivers": scores,
-    }
-    for d, s in scores.items():
-        v = s["validation"]
-        if v:
-            log.info("%s %s: validation spacing RMSPE %.3f, speed RMSPE %.3f, collisions %d/%d",
-                     model_cfg.name, d, v["spacing_rmspe"], v["speed_rmspe"], v["collisions"], v["periods"])
+    results = {}
+    for s, checkpoints in zip(seeds, fitted):
+        scores = score_checkpoints(ds, checkpoints)
+        results[s] = {
+            "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
+            "seed": s, "selection_holdout": float(cfg.selection_holdout),
+            # a job of several seeds: each seed's share of the job's time
+            "fit_seconds": fit_s / len(seeds),
+            # with the invocations an interruption cut short (including work they lost)
+            "fit_seconds_all": (clock.before + fit_s) / len(seeds), "invocations": clock.invocations,
+            "checkpoints": {d: str(p) for d, p in checkpoints.items()},
+            "drivers": scores,
+        }
+        for d, sc in scores.items():
+            v = sc["validation"]
+            if v:
+                log.info("%s %s seed %d: validation spacing RMSPE %.3f, speed RMSPE %.3f, collisions %d/%d",
+                         model_cfg.name, d, s, v["spacing_rmspe"], v["speed_rmspe"], v["collisions"], v["periods"])
+    if len(seeds) == 1:
+        result = results[seeds[0]]
+    else:
+        for s, r in results.items():
+            write_atomic(folders[s] / "metrics.json", json.dumps(r, indent=2))
+        result = {"model": model_cfg.name, "kind": model_cfg.kind, "seeds": seeds,
+                  "per_seed": {str(s): r for s, r in results.items()}}
     write_atomic(metrics_path, json.dumps(result, indent=2))  # written last: its presence means the job finished
     return result
+
+
+def per_seed_results(metrics: dict) -> dict[int, dict]:
+    """A job's ``metrics.json`` as ``{seed: one-seed result}``, for one seed or several."""
+    if "per_seed" in metrics:
+        return {int(s): r for s, r in metrics["per_seed"].items()}
+    return {int(metrics["seed"]): metrics}
 
 
 register_configs()

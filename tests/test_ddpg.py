@@ -12,7 +12,7 @@ import torch
 
 from carfollow.data.dataset import Dataset, Period, PeriodBatch
 from carfollow.models import FitTask, load_policy
-from carfollow.models.ddpg import DDPGConfig, fit
+from carfollow.models.ddpg import DDPGConfig, fit, fit_many
 from carfollow.models.ddpg.agent import (
     BatchedAdam,
     DDPGLearner,
@@ -28,6 +28,7 @@ from carfollow.models.ddpg.networks import DDPGPolicy, init_table, network_shape
 from carfollow.models.ddpg.noise import OUNoise
 from carfollow.models.ddpg.trainer import BatchTrainer
 from carfollow.models.nets import scale_states
+from carfollow.models.selection import DEFAULT_HOLDOUT
 from carfollow.models.zero import ZeroPolicy
 from carfollow.sim import simulate
 
@@ -53,9 +54,9 @@ def data() -> Dataset:
     return Dataset(make_periods("a", 4, 2, 40, 1) + make_periods("b", 3, 2, 30, 2) + make_periods("c", 5, 2, 35, 3))
 
 
-def trainer(data, drivers, path, seed=3, **overrides) -> BatchTrainer:
+def trainer(data, drivers, path, seed=3, holdout=DEFAULT_HOLDOUT, **overrides) -> BatchTrainer:
     cfg = DDPGConfig(**{**TINY, **overrides})
-    return BatchTrainer(cfg, drivers, data, seed, path / "state.pt", progress=False)
+    return BatchTrainer(cfg, drivers, data, seed, path / "state.pt", progress=False, holdout=holdout)
 
 
 def strip_timing(history):
@@ -77,8 +78,8 @@ def assert_histories_close(h1, h2):
 @pytest.mark.parametrize("overrides", [
     {},
     # b reaches replay start only in episode 2: it idles, never having stepped, while a and c learn
-    {"period_order": "shuffle", "history": 3, "critic_action_history": True, "selection": "honest",
-     "honest_holdout": 1, "reward": "spacing", "warmup_policy": "ou", "replay_start": 100},
+    {"period_order": "shuffle", "history": 3, "critic_action_history": True, "selection": "paper",
+     "reward": "spacing", "warmup_policy": "ou", "replay_start": 100},
 ])
 def test_agents_trained_together_equal_agents_trained_alone(data, tmp_path, overrides):
     drivers = ["a", "b", "c"]
@@ -130,6 +131,60 @@ def test_same_seed_same_run_other_seed_other_run(data, tmp_path):
     assert torch.equal(runs[0].learner.params, runs[1].learner.params)
     assert strip_timing(runs[0].history) == strip_timing(runs[1].history)
     assert not torch.equal(runs[0].learner.params, runs[2].learner.params)
+
+
+def agent_rows(tr: BatchTrainer, k: int) -> dict[str, torch.Tensor]:
+    """Everything agent k of a trainer owns: weights, targets, Adam state, memory, counters, noise."""
+    L = tr.learner
+    return {"params": L.params[k], "targets": L.targets[k], "clock": L.clock.steps[k], "b1t": L.clock.b1t[k],
+            "actor_m": L.actor_opt.m[k], "actor_v": L.actor_opt.v[k], "critic_m": L.critic_opt.m[k],
+            # the memory's last row is a scratch row that idle agents write to
+            "critic_v": L.critic_opt.v[k], "memory": tr.buffer.table[k, :tr.buffer.capacity],
+            "memory_pos": tr.buffer.pos[k],
+            "steps": tr.steps[k], "noise": tr.noise.x[k]}
+
+
+def test_seeds_trained_together_are_bitwise_each_seed_trained_alone(data, tmp_path):
+    """K = drivers x seeds agents in one lockstep trainer, an agent being a (driver, seed) pair:
+    every agent's state and history are bitwise those of separate runs, one per seed (the
+    variant's drivers batched, as `carfollow.train seed=<s>` trains them), and its weights bitwise
+    those of a run of the agent alone."""
+    drivers, seeds = ["a", "b"], [5, 6]
+    agents = [(d, s) for s in seeds for d in drivers]
+    together = BatchTrainer(DDPGConfig(**TINY), [d for d, _ in agents], data, 0, tmp_path / "all.pt",
+                            progress=False, seeds=[s for _, s in agents])
+    together.run(resume=False)
+    assert len({float(together.learner.params[k].sum()) for k in range(len(agents))}) == len(agents)
+    for i, s in enumerate(seeds):
+        per_seed = trainer(data, drivers, tmp_path / f"seed-{s}", seed=s)
+        per_seed.run(resume=False)
+        for j, d in enumerate(drivers):
+            k = i * len(drivers) + j
+            mine, theirs = agent_rows(together, k), agent_rows(per_seed, j)
+            for key in mine:
+                assert torch.equal(mine[key], theirs[key]), (d, s, key)
+            assert strip_timing([together.history[k]]) == strip_timing([per_seed.history[j]]), (d, s)
+            assert together.choices(k) == per_seed.choices(j)
+            assert together.reference["initial"]["validation"][k] == per_seed.reference["initial"]["validation"][j]
+    for k, (d, s) in enumerate(agents):
+        alone = trainer(data, [d], tmp_path / f"{d}-{s}", seed=s)
+        alone.run(resume=False)
+        for key in ("params", "targets", "actor_v", "critic_v", "memory", "steps"):
+            assert torch.equal(agent_rows(together, k)[key], agent_rows(alone, 0)[key]), (d, s, key)
+
+
+def test_fit_of_several_seeds_writes_each_seeds_own_checkpoints(data, tmp_path):
+    tasks = [_task(data, tmp_path / f"s{s}", ["a", "b"], seed=s) for s in (1, 2)]
+    batched = fit_many(tasks, tmp_path / "job")
+    assert len(list((tmp_path / "job" / "train_state").glob("*.pt"))) == 1  # one trainer for 2 x 2 agents
+    for s, paths in zip((1, 2), batched):
+        alone = fit(_task(data, tmp_path / f"alone{s}", ["a", "b"], seed=s))
+        for d in ("a", "b"):
+            p, q = torch.load(paths[d], weights_only=True), torch.load(alone[d], weights_only=True)
+            assert p["seed"] == s and p["driver"] == d
+            for key, t in q["state"]["actor"].items():
+                assert torch.equal(p["state"]["actor"][key], t)
+            assert strip_timing([p["history"]]) == strip_timing([q["history"]])
 
 
 def test_subnormals_are_flushed_only_while_training(data, tmp_path):
@@ -384,8 +439,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(data, tmp_path):
         changed.run(resume=True)
 
 
-def _task(data, tmp_path, drivers, force=False, **overrides):
-    return FitTask(model=DDPGConfig(**{**TINY, **overrides}), data=data, drivers=drivers, seed=1,
+def _task(data, tmp_path, drivers, force=False, seed=1, **overrides):
+    return FitTask(model=DDPGConfig(**{**TINY, **overrides}), data=data, drivers=drivers, seed=seed,
                    out_dir=tmp_path / "job", log_dir=tmp_path / "job" / "tb", config_yaml="model: tiny\n",
                    force=force, progress=False)
 
@@ -414,12 +469,12 @@ def test_fit_skips_finished_work_continues_longer_runs_and_loads(data, tmp_path)
 def test_policy_checkpoint_round_trip(data, tmp_path):
     task = _task(data, tmp_path, ["a", "c"], selection="last", episodes=2)
     tr = BatchTrainer(task.model, task.drivers, data, task.seed, tmp_path / "state.pt",
-                      policy_paths={d: task.checkpoint_path(d) for d in task.drivers}, progress=False)
+                      policy_paths={d: task.checkpoint_path(d) for d in task.drivers}, progress=False, holdout=0.0)
     paths = tr.run(resume=False)
     payload = torch.load(paths["c"], weights_only=True)
     assert payload["kind"] == "ddpg" and payload["selection"]["rule"] == "last"
     assert set(payload["selection"]["choices"]) == {"paper", "honest", "calibration", "last"}
-    assert payload["selection"]["choices"]["honest"] is None  # no held-out slice with selection=last
+    assert payload["selection"]["choices"]["honest"] is None  # no selection slice (holdout 0)
     assert len(payload["history"]) == 2 and "validation" in payload["history"][0]
     assert payload["reference"]["zero"]["validation"]["speed_rmspe"] > 0
     assert payload["reference"]["initial"]["validation"]["speed_rmspe"] > 0  # the untrained actor
@@ -437,9 +492,11 @@ def test_policy_checkpoint_round_trip(data, tmp_path):
 
 
 def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
-    tr = trainer(data, ["a", "c"], tmp_path, episodes=3, selection="honest", honest_holdout=1)
+    tr = trainer(data, ["a", "c"], tmp_path, episodes=3, holdout=0.4)  # selection: honest, the default
     tr.run(resume=False)
-    assert [len(a.train) for a in tr.agents] == [3, 4] and [len(a.holdout) for a in tr.agents] == [1, 1]
+    # the run's selection slice: the last round(0.4 n) calibration periods, not trained on
+    assert [len(a.train) for a in tr.agents] == [2, 3] and [len(a.holdout) for a in tr.agents] == [2, 2]
+    assert [p.period for p in tr.agents[0].holdout] == ["a-2", "a-3"]
     for k in range(2):
         h = tr.history[k]
         honest = min(range(3), key=lambda i: h[i]["holdout"]["spacing_rmspe"]) + 1
@@ -453,8 +510,10 @@ def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
 def test_bad_config_is_rejected_with_the_key_named(data, tmp_path):
     with pytest.raises(ValueError, match="reward"):
         trainer(data, ["a"], tmp_path, reward="distance")
-    with pytest.raises(ValueError, match="honest_holdout"):
-        trainer(data, ["b"], tmp_path, selection="honest", honest_holdout=3)
+    with pytest.raises(ValueError, match="selection_holdout"):
+        trainer(data, ["b"], tmp_path, selection="honest", holdout=0.0)
+    with pytest.raises(ValueError, match="selection_holdout"):
+        trainer(data, ["b"], tmp_path, holdout=1.0)
 
 
 def test_reward_grows_as_disparity_shrinks():

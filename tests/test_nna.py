@@ -35,7 +35,7 @@ def state_rows(periods):
 
 def test_nna_learns_a_known_linear_acceleration_law():
     train = law_periods(6, seed=0)
-    net, logs = train_nets([train], [1], NNaConfig(epochs=150, patience=30, lr=3e-3))
+    net, logs = train_nets([train[:5]], [1], NNaConfig(epochs=150, patience=30, lr=3e-3), holdouts=[train[5:]])
     assert logs[0]["best_holdout_mse"] < 2e-3
     held_out = state_rows(law_periods(3, seed=99))
     with torch.no_grad():
@@ -56,7 +56,7 @@ def test_windows_are_oldest_first_and_repeat_the_first_state():
 
 def test_nna_rt_reads_ten_states_through_thirty_inputs():
     periods = law_periods(3, seed=1, n=80)
-    cfg = NNaConfig(history=10, hidden=100, epochs=3, holdout=0.0)
+    cfg = NNaConfig(history=10, hidden=100, epochs=3)
     net, _ = train_nets([periods], [0], cfg)
     assert net.hidden.weight.shape == (1, 30, 100)
     roll = simulate(MLPPolicy(net, 10, 3.0), PeriodBatch.from_periods(periods))
@@ -66,15 +66,15 @@ def test_nna_rt_reads_ten_states_through_thirty_inputs():
 def test_drivers_train_independently_and_reproducibly():
     a, b = law_periods(4, seed=2, driver="a", n=120), law_periods(4, seed=3, driver="b", n=90)
     cfg = NNaConfig(epochs=12, patience=3)
-    together, logs = train_nets([a, b], [11, 12], cfg)
-    alone, logs_a = train_nets([a], [11], cfg)
-    again, _ = train_nets([a, b], [11, 12], cfg)
+    together, logs = train_nets([a[:3], b[:3]], [11, 12], cfg, holdouts=[a[3:], b[3:]])
+    alone, logs_a = train_nets([a[:3]], [11], cfg, holdouts=[a[3:]])
+    again, _ = train_nets([a[:3], b[:3]], [11, 12], cfg, holdouts=[a[3:], b[3:]])
     for p_together, p_alone, p_again in zip(together.parameters(), alone.parameters(), again.parameters()):
         # same samples, same updates; only the batched products' float rounding may differ
         torch.testing.assert_close(p_together[0], p_alone[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(p_together, p_again, rtol=0, atol=0)
     assert logs[0]["best_epoch"] == logs_a[0]["best_epoch"] and logs[0]["epochs"] == logs_a[0]["epochs"]
-    other, _ = train_nets([a], [13], cfg)
+    other, _ = train_nets([a[:3]], [13], cfg, holdouts=[a[3:]])
     assert not torch.equal(other.hidden.weight, alone.hidden.weight)
 
 
@@ -98,7 +98,5 @@ def test_fit_writes_checkpoints_that_load_and_skips_finished_drivers(tmp_path):
 
 def test_bad_settings_are_clear_errors():
     periods = law_periods(2, 0, n=50)
-    with pytest.raises(ValueError, match="holdout"):
-        train_nets([periods], [0], NNaConfig(holdout=1.5))
     with pytest.raises(ValueError, match="target"):
         train_nets([periods], [0], NNaConfig(target="recorded"))

@@ -19,7 +19,7 @@ from .test_train_config import tiny_dataset
 
 pytestmark = pytest.mark.slow
 
-RESULT_KEYS = {"profile", "data", "table1", "styles", "models", "adaptivity", "timings", "versions", "config"}
+RESULT_KEYS = {"profile", "data", "table1", "styles", "models", "adaptivity", "timings", "versions", "config", "seeds"}
 
 
 def test_miniature_pipeline_every_stage(tmp_path):
@@ -36,12 +36,26 @@ def test_miniature_pipeline_every_stage(tmp_path):
         assert len(r["inter"]["spacing_rmspe"]) == 4 and len(r["inter"]["spacing_rmspe"][0]) == 4
         assert r["intra_mean"]["spacing_rmspe"]["mean"] > 0
     assert set(saved["models"]["ddpg_vrt"]["table4"]) == {"aggressive", "conservative"}
-    assert {"paper", "calibration", "last"} <= set(saved["models"]["ddpg_v"]["selection"])
+    assert {"paper", "calibration", "last", "honest"} <= set(saved["models"]["ddpg_v"]["selection"])
+    assert saved["models"]["ddpg_v"]["selection"]["honest"]["kept"]  # the default protocol
+    # several seeds (tiny: 0 and 1), each with its per-driver numbers; top-level keys are seed 0's
+    assert saved["seeds"] == [0, 1]
+    for model, r in saved["models"].items():
+        assert set(r["per_seed"]) == {"0", "1"}, model
+        s0 = r["per_seed"]["0"]
+        assert s0["intra"] == r["intra"] and s0["checkpoints"] == r["checkpoints"] and s0["inter"] == r["inter"]
+        assert set(r["per_seed"]["1"]["intra"]) == set(drivers) and "inter" in r["per_seed"]["1"]
+    seeded, seed_free = saved["models"]["ddpg_v"]["per_seed"], saved["models"]["loess"]["per_seed"]
+    assert seeded["0"]["intra"] != seeded["1"]["intra"]
+    assert seeded["1"]["selection"]["paper"]["drivers"].keys() == set(drivers)
+    assert seed_free["0"] == seed_free["1"]  # Loess is fitted once and serves both seeds
+    assert "seeds-0-1" in seeded["1"]["checkpoints"][sorted(drivers)[0]]  # DDPG: both seeds in one job
+    assert "/seed-1/" in saved["models"]["idm"]["per_seed"]["1"]["checkpoints"][sorted(drivers)[0]]
     runs = saved["adaptivity"]["runs"]
     assert len(runs) == 3 and len(runs[0]["spacing_rmspe"]) == 1 + 2  # before + 2 episodes
     # Split over processes (tiny: 2 workers, groups of 2 and 1) the curves are those of one batch.
     one = run_adaptivity(dataset_from_config(cfg.data), saved["models"]["ddpg_vrt"],
-                         OmegaConf.merge(cfg.adaptivity, {"workers": 1}), cfg.seed, tmp_path / "one", None,
+                         OmegaConf.merge(cfg.adaptivity, {"workers": 1}), cfg.seeds[0], tmp_path / "one", None,
                          progress=False)
     assert saved["adaptivity"]["workers"] == 2 and one["workers"] == 1
     for split, batched in zip(one["runs"], runs):
@@ -50,7 +64,7 @@ def test_miniature_pipeline_every_stage(tmp_path):
             assert split[key] == pytest.approx(batched[key], rel=1e-4), key
     report = (tmp_path / "REPORT.md").read_text()
     for needle in ("Table 1", "Table 4", "Figure 7", "Figure 9", "Figure 10", "What this run supports",
-                   "Wall time per stage"):
+                   "Wall time per stage", "the paper's rule (looks at validation data", "| paper |"):
         assert needle in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig3_speed_gap.png", "fig6_training_curves.png", "fig7_validation_errors.png",

@@ -48,7 +48,7 @@ def test_per_model_clipping_leaves_each_model_its_own_scale():
 
 def test_training_lowers_the_spacing_loss():
     data = periods(6, seed=3)
-    cfg = RNNConfig(hidden=16, epochs=25, batch_periods=3, holdout=0.0, lr=3e-3)
+    cfg = RNNConfig(hidden=16, epochs=25, batch_periods=3, lr=3e-3)
     net0 = RNNNet(1, 16, generators([7]))
     batch = PeriodBatch.from_periods(data)
     before = float(spacing_loss(simulate(RNNPolicy(net0, 3.0), batch), 0.1)[0])

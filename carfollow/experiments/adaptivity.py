@@ -45,19 +45,31 @@ def pick_runs(drivers: list[str], n_sources: int, seed: int) -> list[tuple[str, 
     return runs
 
 
+def _agent_rows(state: dict) -> list[tuple[str, int]]:
+    drivers = list(state["drivers"])
+    return list(zip(drivers, [int(s) for s in state.get("seeds", [state["seed"]] * len(drivers))]))
+
+
 def _source_train_state_path(policy_path: Path, driver: str) -> Path:
-    """The saved trainer state that trained ``driver`` (beside its policy checkpoint's folder)."""
-    folder = Path(policy_path).parent.parent / "train_state"
-    for path in sorted(folder.glob("*.pt")):
-        if driver in load_checkpoint(path)["state"]["drivers"]:
+    """The saved trainer state that trained ``driver`` with the policy's seed: the one the policy
+    checkpoint names, else the one beside its folder (a job of one seed) or its job's (several)."""
+    payload = load_checkpoint(policy_path)
+    agent = (driver, int(payload.get("seed", 0)))
+    named = Path(payload.get("train_state", {}).get("path", ""))
+    candidates = [named] if named.name else []
+    for folder in (Path(policy_path).parent.parent / "train_state", Path(policy_path).parent.parent.parent / "train_state"):
+        candidates += sorted(folder.glob("*.pt"))
+    for path in candidates:
+        if path.is_file() and agent in _agent_rows(load_checkpoint(path)["state"]):
             return path
-    raise FileNotFoundError(f"{folder}: no trainer state holds driver {driver!r}")
+    raise FileNotFoundError(f"{Path(policy_path).parent.parent}: no trainer state holds driver {driver!r} seed {agent[1]}")
 
 
 def _source_train_state(policy_path: Path, driver: str) -> tuple[dict, int]:
-    """The saved trainer state that trained ``driver``, and the driver's row in it."""
+    """The saved trainer state that trained ``driver`` (with the policy's seed), and its row in it."""
     state = load_checkpoint(_source_train_state_path(policy_path, driver))["state"]
-    return state, list(state["drivers"]).index(driver)
+    seed = int(load_checkpoint(policy_path).get("seed", 0))
+    return state, _agent_rows(state).index((driver, seed))
 
 
 def _load_source_weights(trainer: BatchTrainer, runs: list[tuple[str, str]], checkpoints: dict[str, str]) -> None:
@@ -119,9 +131,12 @@ def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, st
     periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
     data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)
     first = load_checkpoint(checkpoints[runs[0][0]])
-    model_cfg = replace(DDPGConfig(**first["ddpg_config"]), episodes=episodes,
+    # every retraining runs its episodes out (nothing is selected: Figure 10 draws the curves), on
+    # all of the target's calibration periods
+    saved = {k: v for k, v in first["ddpg_config"].items() if k in DDPGConfig.__dataclass_fields__}
+    model_cfg = replace(DDPGConfig(**saved), episodes=episodes, selection="last",
                         max_agents_per_batch=max(len(runs), 1), name=f"{first['ddpg_config']['name']}_adapt")
-    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=progress)
+    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=progress, holdout=0.0)
     if not state_path.exists():
         _load_source_weights(trainer, runs, checkpoints)
         state_path.parent.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,9 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from ..config import seed_folder
+from ..train import per_seed_results
+
 log = logging.getLogger(__name__)
 
 
@@ -44,11 +47,15 @@ def _value(v) -> str:
 class Job:
     model: str
     driver: str
-    seed: int
+    seeds: tuple[int, ...]
+    """The seeds the job trains: one (``seed=<s>``) or several in one process (``seeds=[...]``)."""
+
+    def __post_init__(self):
+        self.seeds = (int(self.seeds),) if isinstance(self.seeds, int) else tuple(int(s) for s in self.seeds)
 
     def folder(self, runs: Path, data_name: str) -> Path:
         """Mirror of ``hydra.sweep.subdir`` in conf/train.yaml."""
-        return runs / data_name / self.model / f"driver-{self.driver}" / f"seed-{self.seed}"
+        return runs / data_name / self.model / f"driver-{self.driver}" / seed_folder(self.seeds[0], self.seeds)
 
 
 def tweaks_override(overrides) -> str:
@@ -57,15 +64,26 @@ def tweaks_override(overrides) -> str:
     return f"tweaks={_value(json.dumps(plain or {}))}"
 
 
-def run_sweep(models: list[str], drivers: list[str], seed: int, runs: Path, data_cfg, launcher: str,
+def seed_overrides(seeds, together: bool) -> list[str]:
+    """``seeds=[0,1,2]`` (one job trains them all) when ``together``, else the sweep ``seed=0,1,2``."""
+    seeds = [int(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
+    if together and len(seeds) > 1:
+        return [f"seeds=[{','.join(map(str, seeds))}]"]
+    return [f"seed={','.join(map(str, seeds))}"]
+
+
+def run_sweep(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
               overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
-              env: dict | None = None) -> None:
-    """One multirun over ``models`` x ``drivers`` (joined with commas, Hydra's sweep syntax);
-    ``overrides`` are the per-kind model settings, ``extra`` any further train overrides."""
+              env: dict | None = None, together: bool = False, selection_holdout: float | None = None) -> None:
+    """One multirun over ``models`` x ``drivers`` x ``seeds`` (joined with commas, Hydra's sweep
+    syntax; ``together``: the seeds in one job per model and driver); ``overrides`` are the
+    per-kind model settings, ``selection_holdout`` the run's selection slice (every job the same),
+    ``extra`` any further train overrides."""
     if not models:
         return
+    holdout = [] if selection_holdout is None else [f"selection_holdout={float(selection_holdout)}"]
     cmd = [sys.executable, "-m", "carfollow.train", "-m",
-           f"model={','.join(models)}", f"driver={','.join(drivers)}", f"seed={seed}",
+           f"model={','.join(models)}", f"driver={','.join(drivers)}", *seed_overrides(seeds, together), *holdout,
            f"paths.root={_value(str(runs))}", f"threads={threads}", f"progress={str(progress).lower()}",
            f"hydra/launcher={launcher}", *data_overrides(data_cfg), tweaks_override(overrides), *extra]
     log.info("sweep: %s", " ".join(cmd[3:6]))
@@ -103,16 +121,22 @@ def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
 
 
 def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
-    """model -> {'drivers': {driver: {calibration, validation}}, 'checkpoints': {...}, 'fit_seconds': s}."""
+    """model -> {'kind', 'fit_seconds' (all jobs, all seeds), 'per_seed': {seed: {'drivers': {driver:
+    {calibration, validation}}, 'checkpoints': {...}}}}, plus 'drivers' and 'checkpoints' of the
+    first seed (in job order)."""
     out: dict[str, dict] = {}
     for job in jobs:
         path = job.folder(runs, data_name) / "metrics.json"
         if not path.exists():
             raise FileNotFoundError(f"{path}: the job {job} did not finish; see its log beside this path")
-        m = json.loads(path.read_text())
-        entry = out.setdefault(job.model, {"kind": m["kind"], "drivers": {}, "checkpoints": {}, "fit_seconds": 0.0})
-        entry["drivers"].update(m["drivers"])
-        entry["checkpoints"].update(m["checkpoints"])
-        # over all the job's invocations where recorded (a job resumed after an interruption)
-        entry["fit_seconds"] += m.get("fit_seconds_all", m["fit_seconds"])
+        for seed, m in per_seed_results(json.loads(path.read_text())).items():
+            entry = out.setdefault(job.model, {"kind": m["kind"], "fit_seconds": 0.0, "per_seed": {}})
+            one = entry["per_seed"].setdefault(seed, {"drivers": {}, "checkpoints": {}})
+            one["drivers"].update(m["drivers"])
+            one["checkpoints"].update(m["checkpoints"])
+            # over all the job's invocations where recorded (a job resumed after an interruption)
+            entry["fit_seconds"] += m.get("fit_seconds_all", m["fit_seconds"])
+    for entry in out.values():
+        first = entry["per_seed"][next(iter(entry["per_seed"]))]
+        entry["drivers"], entry["checkpoints"] = first["drivers"], first["checkpoints"]
     return out

@@ -12,27 +12,35 @@ from .registry import FitTask, driver_seed
 log = logging.getLogger(__name__)
 
 
-def fit_batched(task: FitTask, kind: str, train: Callable, checkpoint_state: Callable[[object, int], dict]
-                ) -> dict[str, Path]:
-    """Skip fitted drivers, train the rest as one batch (``train(groups, seeds, cfg, progress,
-    writers, desc) -> (net, logs)``), and save model ``m``'s ``checkpoint_state(net, m)`` per driver."""
+def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_state: Callable[[object, int], dict]
+                ) -> list[dict[str, Path]]:
+    """Skip fitted drivers, train the rest of every task (tasks that differ in seed: drivers x
+    seeds) as one batch (``train(groups, seeds, cfg, progress, writers, desc, holdouts) -> (net,
+    logs)``: each driver trains on its calibration periods less the run's selection slice and stops
+    early on the slice), and save model ``m``'s ``checkpoint_state(net, m)``; one dict per task."""
     from torch.utils.tensorboard import SummaryWriter
 
-    cfg = task.model
-    out, todo = task.pending()
+    cfg = tasks[0].model
+    outs, todo = [], []  # todo: (task index, driver)
+    for i, task in enumerate(tasks):
+        done, pending = task.pending()
+        outs.append(done)
+        todo += [(i, d) for d in pending]
     if not todo:
-        return out
-    groups = task.calibration_periods(todo)
-    writers = [SummaryWriter(str(task.log_dir / str(d))) for d in todo]
+        return outs
+    splits = [tasks[i].selection_split(d) for i, d in todo]
+    writers = [SummaryWriter(str(tasks[i].log_dir / str(d))) for i, d in todo]
     try:
-        net, logs = train(groups, [driver_seed(task.seed, d) for d in todo], cfg, task.progress, writers,
-                          desc=cfg.name)
+        net, logs = train([fit for fit, _ in splits], [driver_seed(tasks[i].seed, d) for i, d in todo], cfg,
+                          tasks[0].progress, writers, desc=cfg.name, holdouts=[hold for _, hold in splits])
     finally:
         for w in writers:
             w.close()
-    for m, driver in enumerate(todo):
+    for m, (i, driver) in enumerate(todo):
+        task = tasks[i]
         summary = ", ".join(f"{k} {v:.5g}" for k, v in logs[m].items())
-        log.info("%s %s: %s", cfg.name, driver, summary)
-        out[driver] = save_checkpoint(task.checkpoint_path(driver), kind, checkpoint_state(net, m), task.config_yaml,
-                                      training={k: float(v) for k, v in logs[m].items()})
-    return out
+        log.info("%s %s seed %d: %s", cfg.name, driver, task.seed, summary)
+        outs[i][driver] = save_checkpoint(task.checkpoint_path(driver), kind, checkpoint_state(net, m),
+                                          task.config_yaml, training={k: float(v) for k, v in logs[m].items()},
+                                          selection_holdout=task.selection_holdout, seed=task.seed)
+    return outs

@@ -306,16 +306,36 @@ def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bo
     return best, results
 
 
+def pick_run(runs: Sequence[RunResult], holdout: Sequence[Period], cfg: IDMConfig) -> tuple[RunResult, dict | None]:
+    """The run kept: with a selection slice, the one whose parameters have the lowest fitness (the
+    same objective) on the slice, ties to the earlier run; without one, the lowest calibration
+    fitness. Returns it and, with a slice, every run's slice fitness/RMSPE/collisions."""
+    if not holdout or len(runs) < 2:
+        return min(runs, key=lambda r: r.fitness), None
+    fitness, rmspe, coll = SpacingObjective(holdout, cfg)(np.stack([r.params for r in runs]))
+    k = int(np.argmin(fitness))
+    return runs[k], {"fitness": fitness.tolist(), "spacing_rmspe": rmspe.tolist(), "collisions": coll.tolist(),
+                     "kept_run": k}
+
+
 def fit_idm(task: FitTask) -> dict:
+    """Per driver: ``cfg.runs`` GA runs. With several runs the choice among them is a selection,
+    so it follows the run's protocol: the GAs fit the calibration periods less the selection
+    slice and the run best on the slice is kept (:mod:`carfollow.models.selection`); a single run
+    selects nothing and fits every calibration period."""
     from torch.utils.tensorboard import SummaryWriter
 
     cfg: IDMConfig = task.model
     out, todo = task.pending()
-    for driver, periods in zip(todo, task.calibration_periods(todo)):
+    for driver in todo:
+        periods, holdout = task.selection_split(driver)
+        if cfg.runs < 2:
+            periods, holdout = periods + holdout, []
         writer = SummaryWriter(str(task.log_dir / str(driver)))
         try:
             base = driver_seed(task.seed, driver)
-            best, runs = calibrate(periods, cfg, base, task.progress, desc=f"idm {driver}")
+            _, runs = calibrate(periods, cfg, base, task.progress, desc=f"idm {driver}")
+            best, on_slice = pick_run(runs, holdout, cfg)
             for run in runs:
                 for gen, (f, e) in enumerate(zip(run.history, run.rmspe_history), start=1):
                     writer.add_scalar(f"run{run.seed - base:02d}/best_fitness", f, gen)
@@ -324,12 +344,15 @@ def fit_idm(task: FitTask) -> dict:
             writer.add_text("config", f"```\n{task.config_yaml}\n```")
         finally:
             writer.close()
-        log.info("%s: best of %d GA runs: spacing RMSPE %.4f, %d collisions, params %s", driver, len(runs),
+        log.info("%s: run %d of %d GA runs kept (%s): spacing RMSPE %.4f, %d collisions, params %s", driver,
+                 best.seed - base, len(runs), "best on the selection slice" if on_slice else "best fitness",
                  best.spacing_rmspe, best.collisions,
                  ", ".join(f"{n}={x:.3f}" for n, x in zip(PARAM_NAMES, best.params)))
         state = {"params": torch.as_tensor(best.params, dtype=torch.float64).reshape(1, -1),
                  "min_spacing": float(cfg.min_spacing), "max_deceleration": float(cfg.max_deceleration)}
         out[driver] = save_checkpoint(task.checkpoint_path(driver), "idm", state, task.config_yaml, param_names=list(PARAM_NAMES),
                                       fitness=best.fitness, spacing_rmspe=best.spacing_rmspe,
-                                      collisions=best.collisions, runs=[r.as_dict() for r in runs])
+                                      collisions=best.collisions, runs=[r.as_dict() for r in runs],
+                                      selection={"holdout_periods": len(holdout), "runs_on_slice": on_slice},
+                                      selection_holdout=task.selection_holdout, seed=task.seed)
     return out

@@ -58,7 +58,7 @@ class LoessConfig:
     difference; ``derived`` = always the forward difference (what Eq. 3 integrates)."""
     max_samples: int = 0
     """Fit on at most this many samples, drawn at random from the driver's calibration samples
-    (0: all)."""
+    (0: all); the draw is fixed per driver (seed 0), so the fit does not depend on the job seed."""
     grid: list[int] = field(default_factory=lambda: [61, 121, 61])
     """Grid points along (relative speed, gap, speed), spanning the calibration data's range."""
     clamp_to_observed: bool = True
@@ -215,7 +215,9 @@ def fit(task: FitTask):
                                 disable=not task.progress, leave=False):
         x, y = samples(periods, cfg.target)
         if cfg.max_samples and len(x) > cfg.max_samples:
-            keep = np.random.default_rng(driver_seed(task.seed, driver)).choice(len(x), cfg.max_samples, replace=False)
+            # fixed per driver, not per seed: the fit is then seed-free and a run with several
+            # seeds fits Loess once (ModelKind.uses_seed)
+            keep = np.random.default_rng(driver_seed(0, driver)).choice(len(x), cfg.max_samples, replace=False)
             x, y = x[np.sort(keep)], y[np.sort(keep)]
         model = Loess(x, y, cfg)
         values, lo, hi = tabulate(model, x, y, cfg)
@@ -235,4 +237,4 @@ def load(payload: dict) -> GridPolicy:
     return GridPolicy(s["values"], s["lower"].to(s["values"].dtype), s["upper"].to(s["values"].dtype))
 
 
-KIND = register(ModelKind("loess", LoessConfig, fit, load))
+KIND = register(ModelKind("loess", LoessConfig, fit, load, uses_seed=False))

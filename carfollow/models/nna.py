@@ -8,8 +8,8 @@ simulator like every other model. NNaRT is the same kind with ``history=10`` (th
 and 100 hidden units (``conf/model/nna_rt.yaml``).
 
 All drivers of a task train at once as M independent networks (stacked weights, one batched
-product). Each driver's initial weights, hold-out split and minibatch order come from its own
-seeded generators, the loss is a sum of per-driver losses and Adam is element-wise, so a driver's
+product). Each driver's initial weights and minibatch order come from its own seeded generators (its
+hold-out slice is the run's selection slice), the loss is a sum of per-driver losses and Adam is element-wise, so a driver's
 model is the same whether it is fitted alone or beside others (up to the float rounding of the
 batched products, ~1e-7).
 """
@@ -55,9 +55,6 @@ class NNaConfig:
     """Samples per update (paper silent)."""
     epochs: int = 200
     """Most passes over a driver's training samples; an epoch is ceil(samples / batch_size) updates."""
-    holdout: float = 0.2
-    """Fraction of a driver's calibration periods (whole periods, drawn at random) held out for early
-    stopping on acceleration MSE; 0 trains on all periods for exactly ``epochs`` epochs."""
     patience: int = 20
     """Stop a driver after this many epochs without a lower hold-out MSE; its best epoch is kept."""
 
@@ -110,19 +107,6 @@ def training_samples(periods: Sequence[Period], history: int, target: str) -> tu
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def split_holdout(periods: Sequence[Period], fraction: float, rng: np.random.Generator):
-    """(training periods, hold-out periods): whole periods, at least one of each when holding out."""
-    periods = list(periods)
-    if not 0.0 <= fraction < 1.0:
-        raise ValueError(f"holdout must be in [0, 1), got {fraction}")
-    if fraction == 0.0 or len(periods) < 2:
-        return periods, []
-    n_hold = min(len(periods) - 1, max(1, round(fraction * len(periods))))
-    order = rng.permutation(len(periods))
-    hold = set(order[:n_hold].tolist())
-    return [p for i, p in enumerate(periods) if i not in hold], [p for i, p in enumerate(periods) if i in hold]
-
-
 def padded(arrays: Sequence[np.ndarray], dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """Stack per-driver arrays ``(N_m, ...)`` into ``(M, N_max, ...)`` plus a mask ``(M, N_max)``."""
     n_max = max(1, max(len(a) for a in arrays))
@@ -149,14 +133,17 @@ class IndexStream:
 
 
 def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NNaConfig, progress: bool = False,
-               writers: Sequence | None = None, desc: str = "nna") -> tuple[BatchedMLP, list[dict]]:
-    """Fit one network per group of calibration periods; returns the M networks and per-model logs."""
+               writers: Sequence | None = None, desc: str = "nna",
+               holdouts: Sequence[Sequence[Period]] | None = None) -> tuple[BatchedMLP, list[dict]]:
+    """Fit one network per group of training periods, early-stopped on its ``holdouts`` group (the
+    selection slice, :func:`carfollow.models.selection.selection_split`; an empty or missing group:
+    exactly ``epochs`` epochs, the last kept); returns the M networks and per-model logs."""
     M, H = len(groups), int(cfg.history)
     if H < 1 or cfg.hidden < 1 or cfg.batch_size < 1 or cfg.epochs < 1 or cfg.patience < 1:
         raise ValueError("nna: history, hidden, batch_size, epochs and patience must be at least 1")
     train_x, train_y, hold_x, hold_y, streams, inits = [], [], [], [], [], []
-    for periods, seed in zip(groups, seeds):
-        fit_p, hold_p = split_holdout(periods, cfg.holdout, np.random.default_rng(seed))
+    holdouts = holdouts if holdouts is not None else [[] for _ in groups]
+    for fit_p, hold_p, seed in zip(groups, holdouts, seeds):
         x, y = training_samples(fit_p, H, cfg.target)
         train_x.append(x)
         train_y.append(y)
@@ -219,13 +206,18 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
 
 
 def fit(task: FitTask):
-    cfg: NNaConfig = task.model
+    return fit_many([task])[0]
+
+
+def fit_many(tasks: list[FitTask], state_dir=None):
+    """Every task's drivers (several seeds' tasks: drivers x seeds) as one batch of networks."""
+    cfg: NNaConfig = tasks[0].model
 
     def checkpoint_state(net, m: int) -> dict:
         return {"net": {k: v.detach().clone() for k, v in net.select([m]).state_dict().items()},
                 "history": cfg.history, "hidden": cfg.hidden, "action_bound": cfg.action_bound}
 
-    return fit_batched(task, "nna", train_nets, checkpoint_state)
+    return fit_batched(tasks, "nna", train_nets, checkpoint_state)
 
 
 def load(payload: dict) -> MLPPolicy:
@@ -237,4 +229,4 @@ def load(payload: dict) -> MLPPolicy:
     return MLPPolicy(net, history, float(state["action_bound"]))
 
 
-KIND = register(ModelKind("nna", NNaConfig, fit, load))
+KIND = register(ModelKind("nna", NNaConfig, fit, load, fit_many=fit_many))

@@ -16,6 +16,7 @@ from typing import Any
 
 from ..data.dataset import Dataset
 from ..sim.simulator import Policy
+from .selection import DEFAULT_HOLDOUT, selection_split
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,9 @@ class FitTask:
     progress: bool = True
     """Show progress bars."""
     extra: dict = field(default_factory=dict)
+    selection_holdout: float = DEFAULT_HOLDOUT
+    """Share of each driver's calibration periods held out for selection and early stopping, the
+    same for every kind of a run (:mod:`carfollow.models.selection`); 0 holds out nothing."""
 
     def checkpoint_path(self, driver: str) -> Path:
         return self.out_dir / "models" / f"{safe_name(driver)}.pt"
@@ -68,6 +72,12 @@ class FitTask:
         return groups
 
 
+    def selection_split(self, driver: str) -> tuple[list, list]:
+        """The driver's (periods to fit on, held-out selection slice), for kinds that select or
+        stop early; a driver without calibration periods is an error."""
+        return selection_split(self.calibration_periods([driver])[0], self.selection_holdout)
+
+
 def driver_seed(seed: int, driver: str) -> int:
     """A seed for one driver's model that depends on the job seed and the driver id only.
 
@@ -89,6 +99,20 @@ class ModelKind:
     """Fits every driver of the task; returns driver -> checkpoint path."""
     load: Callable[[dict], Policy]
     """Builds a ready policy (M = 1) from a checkpoint dict."""
+    fit_many: Callable[[list[FitTask], Path], list[dict[str, Path]]] | None = None
+    """``fit_many(tasks, state_dir)`` fits several tasks that differ only in seed (and output
+    folder) in one go, e.g. the DDPG lockstep trainer over drivers x seeds, keeping any shared
+    training state under ``state_dir``; each task's result must equal ``fit(task)``'s. None: the
+    tasks are fitted one after the other."""
+    uses_seed: bool = True
+    """False for kinds whose fit does not depend on the seed (Loess, zero): a run with several
+    seeds fits them once and reuses the fit for every seed."""
+
+    def fit_tasks(self, tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
+        """``[fit(t) for t in tasks]``, batched through ``fit_many`` where the kind has one."""
+        if self.fit_many is not None and len(tasks) > 1:
+            return self.fit_many(tasks, state_dir)
+        return [self.fit(t) for t in tasks]
 
 
 KINDS: dict[str, ModelKind] = {}

@@ -12,7 +12,7 @@ whole simulated periods (``carfollow.sim.simulate(..., grad=True)``: the kinemat
 graph), with Adam on minibatches of periods.
 
 All drivers of a task train at once as M independent RNNs; each driver's initial weights,
-hold-out split and minibatch order come from its own generators, gradients are clipped per model
+minibatch order come from its own generators (its hold-out slice is the run's selection slice), gradients are clipped per model
 and Adam is element-wise, so a driver's model does not depend on its companions.
 """
 
@@ -33,7 +33,7 @@ from ..sim.metrics import masked_mse, pooled_rmspe
 from ..sim.simulator import simulate
 from .batched_fit import fit_batched
 from .nets import BatchedLinear, KeepBest, generators, scale_states
-from .nna import IndexStream, split_holdout
+from .nna import IndexStream
 from .registry import FitTask, ModelKind, register
 
 log = logging.getLogger(__name__)
@@ -59,9 +59,6 @@ class RNNConfig:
     grad_clip: float = 1.0
     """Clip each model's gradient to this L2 norm before the Adam step (0: no clipping); long
     back-propagation through the spacing integrator can produce spikes."""
-    holdout: float = 0.2
-    """Fraction of a driver's calibration periods held out for early stopping on Eq. C.3 (0: none,
-    train exactly ``epochs`` epochs and keep the last)."""
     patience: int = 20
     """Stop a driver after this many epochs without a lower hold-out loss; its best epoch is kept."""
     min_spacing_obs: float = 0.1
@@ -153,14 +150,18 @@ def clip_per_model(params: Sequence[torch.Tensor], max_norm: float) -> torch.Ten
 
 
 def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RNNConfig, progress: bool = False,
-               writers: Sequence | None = None, desc: str = "rnn") -> tuple[RNNNet, list[dict]]:
-    """Fit one RNN per group of calibration periods; returns the M RNNs and per-model logs."""
+               writers: Sequence | None = None, desc: str = "rnn",
+               holdouts: Sequence[Sequence[Period]] | None = None) -> tuple[RNNNet, list[dict]]:
+    """Fit one RNN per group of training periods, early-stopped on its ``holdouts`` group (the
+    selection slice, :func:`carfollow.models.selection.selection_split`; an empty or missing group:
+    exactly ``epochs`` epochs, the last kept); returns the M RNNs and per-model logs."""
     if cfg.hidden < 1 or cfg.epochs < 1 or cfg.patience < 1 or cfg.batch_periods < 0:
         raise ValueError("rnn: hidden, epochs and patience must be at least 1, batch_periods at least 0")
     M = len(groups)
     fit_groups, hold_groups, streams, inits = [], [], [], []
-    for periods, seed in zip(groups, seeds):
-        fit_p, hold_p = split_holdout(periods, cfg.holdout, np.random.default_rng(seed))
+    holdouts = holdouts if holdouts is not None else [[] for _ in groups]
+    for periods, hold_p, seed in zip(groups, holdouts, seeds):
+        fit_p, hold_p = list(periods), list(hold_p)
         fit_groups.append(fit_p)
         hold_groups.append(hold_p)
         streams.append(IndexStream(len(fit_p), torch.Generator().manual_seed(seed + 1)))
@@ -222,13 +223,18 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
 
 
 def fit(task: FitTask):
-    cfg: RNNConfig = task.model
+    return fit_many([task])[0]
+
+
+def fit_many(tasks: list[FitTask], state_dir=None):
+    """Every task's drivers (several seeds' tasks: drivers x seeds) as one batch of networks."""
+    cfg: RNNConfig = tasks[0].model
 
     def checkpoint_state(net, m: int) -> dict:
         return {"net": {k: v.detach().clone() for k, v in net.select([m]).state_dict().items()},
                 "hidden": cfg.hidden, "action_bound": cfg.action_bound}
 
-    return fit_batched(task, "rnn", train_rnns, checkpoint_state)
+    return fit_batched(tasks, "rnn", train_rnns, checkpoint_state)
 
 
 def load(payload: dict) -> RNNPolicy:
@@ -239,4 +245,4 @@ def load(payload: dict) -> RNNPolicy:
     return RNNPolicy(net, float(state["action_bound"]))
 
 
-KIND = register(ModelKind("rnn", RNNConfig, fit, load))
+KIND = register(ModelKind("rnn", RNNConfig, fit, load, fit_many=fit_many))

@@ -36,4 +36,4 @@ def fit(task: FitTask):
     return {d: save_checkpoint(task.checkpoint_path(d), "zero", {}, task.config_yaml) for d in task.drivers}
 
 
-KIND = register(ModelKind("zero", ZeroConfig, fit, lambda payload: ZeroPolicy()))
+KIND = register(ModelKind("zero", ZeroConfig, fit, lambda payload: ZeroPolicy(), uses_seed=False))

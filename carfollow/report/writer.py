@@ -100,21 +100,42 @@ def table4_md(t4: dict | None) -> str:
     return "\n".join(lines)
 
 
+#: Whether a DDPG selection rule's choice depends on the validation periods.
+RULE_NOTES = {"honest": "no: the selection slice of the calibration periods, not trained on",
+              "paper": "**yes: looks at the validation periods**",
+              "calibration": "no: in-sample, the training periods themselves", "last": "no: the final episode"}
+
+
 def selection_md(results: dict) -> str:
-    """Both DDPG model-selection rules (NOTES item 3), per model: mean intra-driver validation error."""
+    """Every DDPG model-selection rule (NOTES item 3) computed from the same runs, per model: the
+    validation error of the episode each rule picks, mean over drivers and then over seeds."""
     rows = []
     for m, r in results["models"].items():
-        for rule, vals in (r.get("selection") or {}).items():
-            rows.append(f"| {F.label(m)} | {rule}{' (kept)' if vals.get('kept') else ''} | "
-                        f"{_f(vals.get('spacing_rmspe'))} | {_f(vals.get('speed_rmspe'))} | {_f(vals.get('episode'), 1)} |")
+        seeds = r.get("per_seed") or {"-": {"selection": r.get("selection")}}
+        per_seed = [v.get("selection") or {} for v in seeds.values()]
+        rules = list(dict.fromkeys(rule for sel in per_seed for rule in sel))
+        for rule in sorted(rules, key=lambda x: (x != "paper", x)):
+            vals = [sel[rule] for sel in per_seed if rule in sel]
+            mean = {k: float(np.mean([v[k] for v in vals])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
+            kept = " (kept)" if vals[0].get("kept") else ""
+            rows.append(f"| {F.label(m)} | {rule}{kept} | {RULE_NOTES.get(rule, '')} | {_f(mean['spacing_rmspe'])} | "
+                        f"{_f(mean['speed_rmspe'])} | {_f(mean['episode'], 1)} | {len(vals)} |")
     if not rows:
         return "_No DDPG selection data._"
+    holdout = results.get("selection_holdout")
+    share = f"{holdout:.0%} of" if holdout is not None else "a slice of"
     return "\n".join([
-        "Mean over drivers of the intra-driver validation error of the agent each rule keeps. `paper`: smallest "
-        "calibration + validation spacing RMSPE (the validation periods choose the model); `calibration`: "
-        "smallest calibration spacing RMSPE (never looks at validation data); `last`: the final episode.", "",
-        "| Model | selection rule | intra spacing RMSPE | intra speed RMSPE | mean episode kept |",
-        "|---|---|---|---|---|", *rows])
+        f"Every model that selects or stops early (DDPG's episode, NNa's and RNN's early stopping, IDM's best of "
+        f"several GA runs) chooses on the same held-out slice: the last {share} each driver's calibration periods, "
+        "not trained on; the validation periods never influence these choices. The headline, Figures 7 and 9, "
+        "Table 4 and the adaptivity experiment use the DDPG episode the kept rule picks.", "",
+        "The rows below are the validation error (mean over drivers, then over seeds) of the episode each rule "
+        "picks, all from the same training runs. The `paper` rule (smallest calibration + validation spacing "
+        "RMSPE, as printed) **looks at the validation data**, so its numbers are optimistic and not comparable "
+        "with the headline; `calibration` is the in-sample training error.", "",
+        "| Model | selection rule | chooses by validation data? | intra spacing RMSPE | intra speed RMSPE | "
+        "mean episode kept | seeds |",
+        "|---|---|---|---|---|---|---|", *rows])
 
 
 def conclusions(results: dict) -> list[str]:
@@ -202,8 +223,9 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
                    "not the Shanghai drivers" if d["name"] == "synthetic" else
                    f"the data ({d['name']}) are not the paper's Shanghai drivers")
     lines += [
-        f"- Caveats: {data_caveat}; DDPG agents are selected with the paper's rule, which peeks at the "
-        "validation periods (NOTES item 3), so a rule that never looks at them is reported too.",
+        f"- Caveats: {data_caveat}; every model is selected on a held-out slice of its calibration periods, "
+        "never on validation data; the paper's DDPG selection rule, which looks at the validation periods "
+        "(NOTES item 3), is shown in its own table below.",
         "",
         "## Table 1: descriptive statistics",
         "",
@@ -214,7 +236,8 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         lines += [f"k-means styles agree with the generator's true styles: adjusted Rand index {results['ari']:.2f}.", ""]
     if "fig3" in figs:
         lines += [f"![Figure 3]({figs['fig3']})", ""]
-    lines += ["## DDPG model selection (NOTES item 3)", "", selection_md(results), ""]
+    lines += ["## Model selection, and the paper's rule (looks at validation data; NOTES item 3)", "",
+              selection_md(results), ""]
     if "fig6" in figs:
         lines += ["## Figure 6: training curves", "", f"![Figure 6]({figs['fig6']})", ""]
     if "fig8" in figs:

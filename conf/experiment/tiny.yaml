@@ -4,6 +4,7 @@ name: tiny
 description: "Tiny test profile: 4 drivers x 10 periods, 2 DDPG episodes, a token GA; checks plumbing only."
 launcher: basic
 progress: false
+seeds: [0, 1]
 data:
   synth:
     drivers: 4

@@ -13,7 +13,7 @@ import logging
 from pathlib import Path
 
 from ..checkpoint import load_checkpoint
-from ..registry import FitTask, ModelKind, register
+from ..registry import FitTask, ModelKind, register, safe_name
 from .config import DDPGConfig, check_config
 from .networks import DDPGPolicy, batched_mlp_from_state
 from .trainer import BatchTrainer, config_changes
@@ -29,12 +29,13 @@ def _as_config(model) -> DDPGConfig:
     raise TypeError(f"ddpg expects a DDPGConfig, got {type(model).__name__}")
 
 
-def _finished(path: Path, cfg: DDPGConfig) -> bool:
+def _finished(path: Path, cfg: DDPGConfig, holdout: float) -> bool:
     """A policy checkpoint that already holds this config's full run."""
     if not path.exists():
         return False
     payload = load_checkpoint(path)
     return (int(payload.get("episodes_done", 0)) == cfg.episodes
+            and float(payload.get("selection_holdout", 0.0)) == holdout
             and not config_changes(dict(payload.get("ddpg_config", {})), cfg))
 
 
@@ -42,22 +43,34 @@ def fit(task: FitTask) -> dict[str, Path]:
     """Train every driver of ``task`` (``max_agents_per_batch`` at a time, in lockstep), resuming
     interrupted batches and skipping finished ones unless ``task.force``. ``task.extra`` may hold
     ``ddpg_on_episode``: a callable ``(trainer, episodes_done)`` run after each saved episode."""
-    cfg = check_config(_as_config(task.model))
-    drivers = [str(d) for d in task.drivers]
+    return fit_many([task], task.out_dir)[0]
+
+
+def fit_many(tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
+    """Train the agents of several tasks that differ only in seed (and output folder) together:
+    agent = (driver, seed), ``max_agents_per_batch`` agents per lockstep trainer, the saved
+    trainer states under ``state_dir / 'train_state'``. An agent's run is bitwise the one it has
+    in a task of its own (tests/test_ddpg.py)."""
+    first = tasks[0]
+    cfg = check_config(_as_config(first.model))
+    agents = [(t, str(d)) for t in tasks for d in t.drivers]
     n = cfg.max_agents_per_batch
-    on_episode = task.extra.get("ddpg_on_episode")
-    for i in range(0, len(drivers), n):
-        chunk = drivers[i:i + n]
-        paths = {d: task.checkpoint_path(d) for d in chunk}
-        if not task.force and all(_finished(p, cfg) for p in paths.values()):
-            log.info("ddpg batch %d (%s): finished checkpoints exist, skipping (force=true to redo)",
-                     i // n, ", ".join(chunk))
+    on_episode = first.extra.get("ddpg_on_episode")
+    seeds = sorted({t.seed for t in tasks})
+    for i in range(0, len(agents), n):
+        chunk = agents[i:i + n]
+        paths = [t.checkpoint_path(d) for t, d in chunk]
+        label = ", ".join(d if len(seeds) == 1 else f"{d}/seed {t.seed}" for t, d in chunk)
+        if not first.force and all(_finished(p, cfg, t.selection_holdout) for p, (t, _) in zip(paths, chunk)):
+            log.info("ddpg batch %d (%s): finished checkpoints exist, skipping (force=true to redo)", i // n, label)
             continue
-        trainer = BatchTrainer(cfg, chunk, task.data, task.seed, task.out_dir / "train_state" / f"batch-{i // n}.pt",
-                               policy_paths=paths, log_dir=task.log_dir, config_yaml=task.config_yaml,
-                               progress=task.progress, on_episode=on_episode)
-        trainer.run(resume=not task.force)
-    return {d: task.checkpoint_path(d) for d in drivers}
+        name = f"batch-{i // n}.pt" if len(seeds) == 1 else f"batch-{i // n}-seeds-{'-'.join(map(str, seeds))}.pt"
+        trainer = BatchTrainer(cfg, [d for _, d in chunk], first.data, first.seed, Path(state_dir) / "train_state" / name,
+                               policy_paths=paths, config_yaml=first.config_yaml, progress=first.progress,
+                               on_episode=on_episode, seeds=[t.seed for t, _ in chunk],
+                               holdout=first.selection_holdout, log_dirs=[t.log_dir / safe_name(d) for t, d in chunk])
+        trainer.run(resume=not first.force)
+    return [{d: t.checkpoint_path(d) for d in t.drivers} for t in tasks]
 
 
 def load(payload: dict) -> DDPGPolicy:
@@ -66,6 +79,6 @@ def load(payload: dict) -> DDPGPolicy:
     return DDPGPolicy(actor, net["history"], net["max_acc"], net.get("state_scale", None) or (10.0, 1.0, 20.0))
 
 
-KIND = register(ModelKind("ddpg", DDPGConfig, fit, load))
+KIND = register(ModelKind("ddpg", DDPGConfig, fit, load, fit_many=fit_many))
 
-__all__ = ["KIND", "BatchTrainer", "DDPGConfig", "DDPGPolicy", "fit", "load"]
+__all__ = ["KIND", "BatchTrainer", "DDPGConfig", "DDPGPolicy", "fit", "fit_many", "load"]

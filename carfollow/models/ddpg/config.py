@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 REWARDS = ("speed", "spacing")
-SELECTIONS = ("paper", "honest", "last")
+SELECTIONS = ("honest", "paper", "calibration", "last")
 PERIOD_ORDERS = ("data", "shuffle")
 WARMUP_POLICIES = ("uniform", "ou")
 
@@ -90,12 +90,13 @@ class DDPGConfig:
     period_order: str = "data"
     """Order of the periods within an episode: ``data`` (the dataset's order, every episode) or
     ``shuffle`` (a new permutation per episode from the agent's own generator)."""
-    selection: str = "paper"
-    """Episode whose actor is kept: ``paper`` (smallest calibration + validation spacing RMSPE, as
-    printed; lets validation data pick the model), ``honest`` (smallest spacing RMSPE on the last
-    ``honest_holdout`` calibration periods, which are then not trained on) or ``last``."""
-    honest_holdout: int = 10
-    """Calibration periods held out (the last ones, in data order) for ``selection: honest``."""
+    selection: str = "honest"
+    """Episode whose actor is kept: ``honest`` (smallest spacing RMSPE on the run's selection slice
+    of the calibration periods, which is not trained on: ``selection_holdout`` of the job, the
+    slice every kind selects on), ``paper`` (smallest training + validation spacing RMSPE, as
+    printed; looks at the validation periods), ``calibration`` (smallest spacing RMSPE on the
+    training periods themselves: in-sample, no held-out data) or ``last``. Every rule's choice is
+    tracked in the same run whichever is kept."""
 
     # --- execution ------------------------------------------------------------------------------
     max_agents_per_batch: int = 20
@@ -134,8 +135,6 @@ def check_config(cfg: DDPGConfig) -> DDPGConfig:
     need(0.0 < cfg.tau <= 1.0, f"tau={cfg.tau} must be in (0, 1]")
     need(cfg.reward_eps > 0 and cfg.reward_floor > 0,
          f"reward_eps={cfg.reward_eps} and reward_floor={cfg.reward_floor} must be > 0 (the reward is a log)")
-    need(cfg.honest_holdout >= 1 or cfg.selection != "honest",
-         f"selection=honest needs honest_holdout >= 1, got {cfg.honest_holdout}")
     need(cfg.critic_weight_decay >= 0, f"critic_weight_decay={cfg.critic_weight_decay} must be >= 0")
     need(cfg.max_agents_per_batch >= 1, f"max_agents_per_batch={cfg.max_agents_per_batch} must be >= 1")
     need(cfg.noise_block >= 1, f"noise_block={cfg.noise_block} must be >= 1")

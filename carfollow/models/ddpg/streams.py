@@ -22,11 +22,13 @@ from ..registry import driver_seed
 PURPOSES = ("init", "explore", "replay", "order")
 
 
-def agent_generators(seed: int, drivers: Sequence[str]) -> dict[str, list[torch.Generator]]:
-    """``{purpose: [generator per driver]}``; ``init`` is seeded with ``driver_seed(seed, driver)``."""
+def agent_generators(seed: int | Sequence[int], drivers: Sequence[str]) -> dict[str, list[torch.Generator]]:
+    """``{purpose: [generator per agent]}``; agent k = (driver k, seed k) (``seed``: one for all or
+    one per agent); ``init`` is seeded with ``driver_seed(seed, driver)``."""
     out: dict[str, list[torch.Generator]] = {p: [] for p in PURPOSES}
-    for d in drivers:
-        base = driver_seed(seed, d)
+    seeds = [seed] * len(drivers) if isinstance(seed, int) else list(seed)
+    for d, sd in zip(drivers, seeds):
+        base = driver_seed(sd, d)
         for p in PURPOSES:
             s = base if p == "init" else driver_seed(base, f"ddpg-{p}")
             out[p].append(torch.Generator().manual_seed(s))

@@ -34,6 +34,7 @@ from ...sim.scoring import score_stacked
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..nets import STATE_SCALE
 from ..registry import safe_name
+from ..selection import DEFAULT_HOLDOUT, selection_split
 from ..zero import ZeroPolicy
 from .agent import DDPGLearner
 from .buffer import Columns, ReplayBuffer
@@ -92,21 +93,17 @@ class AgentData:
     validation: list[Period]
 
 
-def split_agent_data(data: Dataset, driver: str, cfg: DDPGConfig) -> AgentData:
-    """A driver's training periods, held-out calibration slice (``selection: honest`` only: the
-    last ``honest_holdout`` calibration periods in data order) and validation periods."""
+def split_agent_data(data: Dataset, driver: str, holdout: float) -> AgentData:
+    """A driver's training periods, held-out selection slice (the run's protocol, the same for
+    every kind: :func:`carfollow.models.selection.selection_split`; empty when ``holdout`` is 0)
+    and validation periods."""
     own = data.select(driver)
     cal = own.select(split="calibration").periods
     val = own.select(split="validation").periods
     if not cal:
         raise ValueError(f"driver {driver!r}: no calibration periods to train on")
-    if cfg.selection == "honest":
-        n = cfg.honest_holdout
-        if len(cal) <= n:
-            raise ValueError(f"driver {driver!r}: selection=honest holds out {n} calibration periods but the "
-                             f"driver has only {len(cal)}; lower honest_holdout")
-        return AgentData(driver, cal[:-n], cal[-n:], val)
-    return AgentData(driver, cal, [], val)
+    train, held = selection_split(cal, holdout)
+    return AgentData(driver, train, held, val)
 
 
 def config_dict(cfg: DDPGConfig) -> dict:
@@ -126,25 +123,46 @@ def config_changes(saved: dict, cfg: DDPGConfig, ignore: Sequence[str] = RESUMAB
 
 
 class BatchTrainer:
+    """K agents in lockstep. An agent is a (driver, seed) pair: ``seeds`` (one per agent; default
+    ``seed`` for all) lets one trainer hold several seeds of the same drivers, each agent's run
+    bitwise the one it has alone. ``policy_paths`` maps a driver to its policy checkpoint, or is a
+    list with one path (or None) per agent; ``log_dirs`` likewise gives per-agent TensorBoard
+    folders (default ``log_dir / <driver>``). ``holdout`` is the run's selection slice
+    (:mod:`carfollow.models.selection`): those calibration periods are not trained on."""
+
     def __init__(self, cfg: DDPGConfig, drivers: Sequence[str], data: Dataset, seed: int, state_path: Path,
-                 policy_paths: dict[str, Path] | None = None, log_dir: Path | None = None, config_yaml: str = "",
-                 progress: bool = True, on_episode: Callable[[BatchTrainer, int], None] | None = None):
+                 policy_paths: dict[str, Path] | Sequence[Path | None] | None = None, log_dir: Path | None = None,
+                 config_yaml: str = "", progress: bool = True,
+                 on_episode: Callable[[BatchTrainer, int], None] | None = None, seeds: Sequence[int] | None = None,
+                 holdout: float = DEFAULT_HOLDOUT, log_dirs: Sequence[Path] | None = None):
         self.cfg = check_config(cfg)
         self.drivers = [str(d) for d in drivers]
         self.K = K = len(self.drivers)
-        self.seed = int(seed)
+        self.seeds = [int(s) for s in seeds] if seeds is not None else [int(seed)] * K
+        if len(self.seeds) != K:
+            raise ValueError(f"{len(self.seeds)} seeds for {K} agents")
+        self.seed = self.seeds[0] if self.seeds else int(seed)
+        self.holdout = float(holdout)
+        if cfg.selection == "honest" and self.holdout == 0:
+            raise ValueError(f"ddpg config ({cfg.name}): selection=honest needs a selection slice; "
+                             "selection_holdout is 0 (use selection=paper, calibration or last)")
         self.state_path = Path(state_path)
-        self.policy_paths = policy_paths or {}
+        if isinstance(policy_paths, dict):
+            self.agent_paths = [policy_paths.get(d) for d in self.drivers]
+        else:
+            self.agent_paths = list(policy_paths) if policy_paths is not None else [None] * K
         self.log_dir = Path(log_dir) if log_dir is not None else None
+        self.log_dirs = list(log_dirs) if log_dirs is not None else (
+            None if self.log_dir is None else [self.log_dir / safe_name(d) for d in self.drivers])
         self.config_yaml = config_yaml
         self.progress = progress
         self.on_episode = on_episode
-        self.agents = [split_agent_data(data, d, cfg) for d in self.drivers]
+        self.agents = [split_agent_data(data, d, self.holdout) for d in self.drivers]
 
         self.layout = network_shapes(cfg.history, cfg.hidden, cfg.critic_action_history)
         n_extra = self.layout.critic.n_in - self.layout.actor.n_in - 1
         self.columns = Columns(3 * cfg.history, n_extra)
-        self.gens = agent_generators(self.seed, self.drivers)
+        self.gens = agent_generators(self.seeds, self.drivers)
         params = init_table(self.layout, self.gens["init"], cfg.final_init)
         self.learner = DDPGLearner(self.layout, self.columns, params, cfg.gamma, cfg.tau, cfg.actor_lr,
                                    cfg.critic_lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps,
@@ -173,12 +191,25 @@ class BatchTrainer:
         return groups
 
     def _score(self, policy) -> dict[str, list[dict]]:
-        """Metrics per split, one dict per agent (empty for an agent without periods in the split)."""
+        """Metrics per split, one dict per agent (empty for an agent without periods in the split).
+        Agents of several seeds are scored one seed at a time: the stacked rollout's float rounding
+        depends on how many models it holds, and this way every number (and so every selection)
+        is bitwise that of a run of the one seed."""
+        parts = {}
+        for k, s in enumerate(self.seeds):
+            parts.setdefault(s, []).append(k)
         out = {}
         for split, groups in self._groups().items():
             if not any(groups):
                 continue
-            scores = score_stacked(policy, groups)
+            scores: list[dict] = [{}] * self.K
+            for idx in parts.values():
+                sub = policy if len(parts) == 1 or not isinstance(policy, DDPGPolicy) else \
+                    DDPGPolicy(policy.actor.select(idx), policy.history, policy.max_acc, policy.state_scale)
+                part = [groups[k] for k in idx]
+                if any(part):
+                    for k, sc in zip(idx, score_stacked(sub, part)):
+                        scores[k] = sc
             out[split] = [s if g else {} for s, g in zip(scores, groups)]
         return out
 
@@ -327,7 +358,7 @@ class BatchTrainer:
 
     # --- TensorBoard and progress ----------------------------------------------------------------
     def _open_writers(self):
-        if self.log_dir is None:
+        if self.log_dirs is None:
             return None
         from torch.utils.tensorboard import SummaryWriter
 
@@ -335,8 +366,8 @@ class BatchTrainer:
         # drop events a previous writer logged from this point on (all of them on a fresh start,
         # e.g. force=true), so that curves do not mix runs
         purge = self.episodes_done + 1 if self.episodes_done else 0
-        for k, d in enumerate(self.drivers):
-            w = SummaryWriter(str(self.log_dir / safe_name(d)), purge_step=purge)
+        for k, folder in enumerate(self.log_dirs):
+            w = SummaryWriter(str(folder), purge_step=purge)
             if not self.episodes_done:
                 if self.config_yaml:
                     w.add_text("config", "```yaml\n" + self.config_yaml + "\n```")
@@ -387,7 +418,8 @@ class BatchTrainer:
     # --- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
-            "drivers": list(self.drivers), "seed": self.seed, "config": config_dict(self.cfg),
+            "drivers": list(self.drivers), "seed": self.seed, "seeds": list(self.seeds), "holdout": self.holdout,
+            "config": config_dict(self.cfg),
             "episodes_done": self.episodes_done, "steps": self.steps.clone(),
             "learner": self.learner.state_dict(), "buffer": self.buffer.state_dict(),
             "noise": self.noise.state_dict(), "explore": self.explore.state_dict(),
@@ -396,9 +428,14 @@ class BatchTrainer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if list(state["drivers"]) != self.drivers or int(state["seed"]) != self.seed:
-            raise ValueError(f"{self.state_path}: saved for drivers {state['drivers']} seed {state['seed']}, "
-                             f"not {self.drivers} seed {self.seed}; run with force=true to start over")
+        seeds = [int(s) for s in state.get("seeds", [state["seed"]] * len(state["drivers"]))]
+        if list(state["drivers"]) != self.drivers or seeds != self.seeds:
+            raise ValueError(f"{self.state_path}: saved for drivers {state['drivers']} seeds {seeds}, "
+                             f"not {self.drivers} seeds {self.seeds}; run with force=true to start over")
+        if float(state.get("holdout", 0.0)) != self.holdout:
+            raise ValueError(f"{self.state_path}: the interrupted run held out selection_holdout="
+                             f"{state.get('holdout', 0.0)} of the calibration periods, not {self.holdout}; "
+                             "run with force=true to start over")
         changed = config_changes(dict(state["config"]), self.cfg)
         if changed:
             raise ValueError(f"{self.state_path}: the interrupted run used different settings "
@@ -427,7 +464,8 @@ class BatchTrainer:
         choices = self.choices(k)
         actors = {rule: actor_state_dict(mlp_views(self._selected_actor_rows(rule), self.layout.actor), k)
                   for rule, ep in choices.items() if ep is not None}
-        rule = self.cfg.selection
+        # a driver too small for a selection slice has no honest choice: its last episode is kept
+        rule = self.cfg.selection if choices.get(self.cfg.selection) is not None else "last"
         return {
             "state": {"actor": actors[rule]},
             "network": {"n_in": self.layout.actor.n_in, "hidden": self.cfg.hidden, "history": self.cfg.history,
@@ -437,23 +475,24 @@ class BatchTrainer:
             "alternatives": actors,
             "history": self.history[k],
             "reference": {name: {split: m[k] for split, m in ref.items()} for name, ref in self.reference.items()},
-            "driver": self.drivers[k], "seed": self.seed, "episodes_done": self.episodes_done,
-            "ddpg_config": config_dict(self.cfg),
+            "driver": self.drivers[k], "seed": self.seeds[k], "episodes_done": self.episodes_done,
+            "ddpg_config": config_dict(self.cfg), "selection_holdout": self.holdout,
+            "train_state": {"path": str(self.state_path), "row": k},
         }
 
     def write_policies(self) -> dict[str, Path]:
         out = {}
-        for k, d in enumerate(self.drivers):
-            if d in self.policy_paths:
+        for k, (d, path) in enumerate(zip(self.drivers, self.agent_paths)):
+            if path is not None:
                 p = self.policy_payload(k)
                 state = p.pop("state")
-                out[d] = save_checkpoint(self.policy_paths[d], "ddpg", state, self.config_yaml, **p)
+                out[d] = save_checkpoint(path, "ddpg", state, self.config_yaml, **p)
         return out
 
     # --- the protocol ----------------------------------------------------------------------------
     def run(self, resume: bool = True) -> dict[str, Path]:
         """Train until ``episodes`` are done (continuing a saved run when ``resume``); write the
-        per-driver policy checkpoints; return them. The saved state is locked meanwhile."""
+        per-agent policy checkpoints; return them (by driver: with several seeds of a driver, the last). The saved state is locked meanwhile."""
         with exclusive(self.state_path):
             return self._run(resume)
 
