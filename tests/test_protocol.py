@@ -3,14 +3,11 @@ slice of the calibration periods (never validation), whatever the seed; and DDPG
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
 from carfollow.data.dataset import Dataset, Period
-from carfollow.models import FitTask, get_kind
-from carfollow.models import calibrate_ga, nna, rnn
+from carfollow.models import FitTask, calibrate_ga, get_kind, nna, rnn
 from carfollow.models.ddpg import BatchTrainer, DDPGConfig
 from carfollow.models.idm import IDMConfig
 from carfollow.models.nna import NNaConfig
@@ -112,13 +109,13 @@ def test_seed_free_kinds_are_marked_and_seeded_kinds_batch_seeds():
 
 
 def learning_data() -> Dataset:
-    """One driver who keeps a steady 1.2 s time gap behind a leader that speeds up and slows down;
-    zero acceleration (the follower holding its initial speed) drifts far from it."""
+    """One driver who keeps a 1.2 s time gap behind a leader whose speed swings +-1.5 m/s; zero
+    acceleration (the follower holding its initial speed) drifts from it by some 70 % in spacing."""
     rng = np.random.default_rng(4)
     periods = []
     for i in range(6):
-        t = np.arange(300) * 0.1
-        vl = 12 + 4 * np.sin(0.15 * t + rng.uniform(0, 6))
+        t = np.arange(200) * 0.1
+        vl = 12 + 1.5 * np.sin(0.2 * t + rng.uniform(0, 6))
         v, s = [vl[0]], [1.2 * vl[0] + 4]
         for k in range(len(t) - 1):
             a = np.clip(0.4 * (s[-1] - 1.2 * v[-1] - 4) + 0.8 * (vl[k] - v[-1]), -3, 3)
@@ -129,12 +126,14 @@ def learning_data() -> Dataset:
 
 
 def test_ddpgv_learns_to_beat_zero_and_its_untrained_actor(tmp_path):
-    cfg = DDPGConfig(name="ddpg_v", reward="speed", episodes=6, replay_start=300, batch_size=64, buffer_size=5000)
+    """Table 2 settings but a short warm-up: 5 episodes of 3 training periods (one held out)."""
+    cfg = DDPGConfig(name="ddpg_v", reward="speed", episodes=5, replay_start=200, batch_size=64, buffer_size=5000)
     tr = BatchTrainer(cfg, ["d"], learning_data(), 0, tmp_path / "state.pt", progress=False, holdout=0.25)
     tr.run(resume=False)
     zero = tr.reference["zero"]["validation"][0]["spacing_rmspe"]
     untrained = tr.reference["initial"]["validation"][0]["spacing_rmspe"]
     kept = tr.history[0][tr.choices(0)["honest"] - 1]["validation"]["spacing_rmspe"]
     last = tr.history[0][-1]["validation"]["spacing_rmspe"]
-    assert kept < 0.7 * min(zero, untrained), (kept, zero, untrained)
-    assert last < min(zero, untrained), (last, zero, untrained)
+    assert zero > 0.5 and untrained > 0.5  # the yardsticks are far off
+    assert kept < 0.5 * min(zero, untrained), (kept, zero, untrained)
+    assert last < 0.5 * min(zero, untrained), (last, zero, untrained)
