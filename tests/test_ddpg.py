@@ -493,6 +493,8 @@ def test_policy_checkpoint_round_trip(data, tmp_path):
 
 def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
     tr = trainer(data, ["a", "c"], tmp_path, episodes=3, holdout=0.4)  # selection: honest, the default
+    snapshots = []
+    tr.on_episode = lambda t, ep: snapshots.append(t.learner.params.clone())
     tr.run(resume=False)
     # the run's selection slice: the last round(0.4 n) calibration periods, not trained on
     assert [len(a.train) for a in tr.agents] == [2, 3] and [len(a.holdout) for a in tr.agents] == [2, 2]
@@ -504,7 +506,12 @@ def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
                     + h[i]["validation"]["spacing_rmspe"]) + 1
         assert tr.choices(k) == {"paper": paper, "honest": honest, "calibration": tr.choices(k)["calibration"],
                                  "last": 3}
-        assert tr.policy_payload(k)["selection"]["episode"] == honest
+        payload = tr.policy_payload(k)
+        assert payload["selection"]["episode"] == honest
+        # the kept episode's actor and critic, saved together (the adaptivity experiment starts from both)
+        kept = snapshots[honest - 1][k]
+        assert torch.equal(payload["critic"]["params"][0], kept[tr.layout.critic_cols])
+        assert torch.equal(payload["state"]["actor"]["out.bias"].flatten(), kept[tr.layout.actor_cols][-1:])
 
 
 def test_bad_config_is_rejected_with_the_key_named(data, tmp_path):

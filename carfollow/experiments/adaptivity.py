@@ -6,9 +6,10 @@ for completeness, on itself. As in the paper, the replay buffer starts empty, so
 split over ``workers`` processes (one trainer each); each retraining has its own id
 ``source>target`` so that its random streams differ from the others' and do not depend on the split.
 
-What the retrained agent starts from: the actor the source run kept (its selected episode) and
-the critic of the source run's last episode (the policy checkpoint holds only the actor; the
-critic is a training device). Target networks start as copies; Adam starts fresh.
+What the retrained agent starts from: the actor and the critic of the episode the source run kept
+(both in its policy checkpoint; for a checkpoint of an older version, which holds the actor only,
+the critic of the source run's last episode from its saved trainer state). Target networks start
+as copies; Adam and the replay memory start fresh.
 """
 
 from __future__ import annotations
@@ -76,9 +77,13 @@ def _load_source_weights(trainer: BatchTrainer, runs: list[tuple[str, str]], che
     params = trainer.learner.params
     layout = trainer.layout
     for k, (source, _) in enumerate(runs):
-        state, row = _source_train_state(Path(checkpoints[source]), source)
-        params[k, layout.critic_cols] = state["learner"]["params"][row, layout.critic_cols]
-        selected = load_checkpoint(checkpoints[source])["state"]["actor"]
+        payload = load_checkpoint(checkpoints[source])
+        if "critic" in payload:  # the kept episode's critic, saved with its actor
+            params[k, layout.critic_cols] = payload["critic"]["params"][0]
+        else:  # a checkpoint of an older version: the source run's last critic
+            state, row = _source_train_state(Path(checkpoints[source]), source)
+            params[k, layout.critic_cols] = state["learner"]["params"][row, layout.critic_cols]
+        selected = payload["state"]["actor"]
         actor = mlp_views(params[:, layout.actor_cols], layout.actor)
         actor.W1[k].copy_(selected["hidden.weight"][0])
         actor.b1[k].copy_(selected["hidden.bias"][0])
@@ -166,8 +171,9 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     runs = pick_runs(ds.drivers, cfg.n_drivers, seed)
     # Reuse only what was trained from these source models (the selected actors and the critics
     # in their trainers' states): a re-fit source means a new start.
-    source_files = {Path(checkpoints[s]) for s, _ in runs} | {_source_train_state_path(Path(checkpoints[s]), s)
-                                                             for s, _ in runs}
+    source_files = {Path(checkpoints[s]) for s, _ in runs} | {
+        _source_train_state_path(Path(checkpoints[s]), s) for s, _ in runs
+        if "critic" not in load_checkpoint(checkpoints[s])}
     sources = fingerprint(sorted(source_files))
     if result_path.exists():
         saved = json.loads(result_path.read_text())

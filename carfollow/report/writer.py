@@ -108,34 +108,36 @@ RULE_NOTES = {"honest": "no: the selection slice of the calibration periods, not
 
 def selection_md(results: dict) -> str:
     """Every DDPG model-selection rule (NOTES item 3) computed from the same runs, per model: the
-    validation error of the episode each rule picks, mean over drivers and then over seeds."""
-    rows = []
+    validation error of the episode each rule picks, mean over drivers and then over seeds; the
+    paper's rule, which looks at the validation periods, in a table of its own."""
+    rows: dict[bool, list[str]] = {False: [], True: []}  # by: does the rule look at validation data?
     for m, r in results["models"].items():
         seeds = r.get("per_seed") or {"-": {"selection": r.get("selection")}}
         per_seed = [v.get("selection") or {} for v in seeds.values()]
-        rules = list(dict.fromkeys(rule for sel in per_seed for rule in sel))
-        for rule in sorted(rules, key=lambda x: (x != "paper", x)):
+        for rule in dict.fromkeys(rule for sel in per_seed for rule in sel):
             vals = [sel[rule] for sel in per_seed if rule in sel]
             mean = {k: float(np.mean([v[k] for v in vals])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
             kept = " (kept)" if vals[0].get("kept") else ""
-            rows.append(f"| {F.label(m)} | {rule}{kept} | {RULE_NOTES.get(rule, '')} | {_f(mean['spacing_rmspe'])} | "
-                        f"{_f(mean['speed_rmspe'])} | {_f(mean['episode'], 1)} | {len(vals)} |")
-    if not rows:
+            rows[rule == "paper"].append(
+                f"| {F.label(m)} | {rule}{kept} | {RULE_NOTES.get(rule, '')} | {_f(mean['spacing_rmspe'])} | "
+                f"{_f(mean['speed_rmspe'])} | {_f(mean['episode'], 1)} | {len(vals)} |")
+    if not rows[False] and not rows[True]:
         return "_No DDPG selection data._"
     holdout = results.get("selection_holdout")
     share = f"{holdout:.0%} of" if holdout is not None else "a slice of"
+    head = ["| Model | selection rule | chooses by validation data? | intra spacing RMSPE | intra speed RMSPE | "
+            "mean episode kept | seeds |", "|---|---|---|---|---|---|---|"]
     return "\n".join([
         f"Every model that selects or stops early (DDPG's episode, NNa's and RNN's early stopping, IDM's best of "
         f"several GA runs) chooses on the same held-out slice: the last {share} each driver's calibration periods, "
         "not trained on; the validation periods never influence these choices. The headline, Figures 7 and 9, "
-        "Table 4 and the adaptivity experiment use the DDPG episode the kept rule picks.", "",
-        "The rows below are the validation error (mean over drivers, then over seeds) of the episode each rule "
-        "picks, all from the same training runs. The `paper` rule (smallest calibration + validation spacing "
-        "RMSPE, as printed) **looks at the validation data**, so its numbers are optimistic and not comparable "
-        "with the headline; `calibration` is the in-sample training error.", "",
-        "| Model | selection rule | chooses by validation data? | intra spacing RMSPE | intra speed RMSPE | "
-        "mean episode kept | seeds |",
-        "|---|---|---|---|---|---|---|", *rows])
+        "Table 4 and the adaptivity experiment use the DDPG episode the kept rule picks. Rows: the validation "
+        "error (mean over drivers, then over seeds) of the episode each rule picks, all from the same training "
+        "runs; `calibration` is the in-sample training error.", "", *head, *rows[False], "",
+        "### The paper's selection rule: looks at the validation data", "",
+        "The episode with the smallest calibration + validation spacing RMSPE, as printed: the validation "
+        "periods choose the model, so these validation errors are optimistic and not comparable with the "
+        "headline or with the other models.", "", *head, *rows[True]])
 
 
 def conclusions(results: dict) -> list[str]:

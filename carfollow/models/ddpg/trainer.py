@@ -177,7 +177,10 @@ class BatchTrainer:
         self.episodes_done = 0
         self.history: list[list[dict]] = [[] for _ in range(K)]
         actor = self.learner.params[:, self.layout.actor_cols]
-        self.best = {r: {"actor": actor.clone(), "score": torch.full((K,), math.inf, dtype=torch.float64),
+        critic = self.learner.params[:, self.layout.critic_cols]
+        # each rule's episode's actor, and its critic (the adaptivity experiment starts from both)
+        self.best = {r: {"actor": actor.clone(), "critic": critic.clone(),
+                         "score": torch.full((K,), math.inf, dtype=torch.float64),
                          "episode": torch.zeros(K, dtype=torch.long)} for r in TRACKED_RULES}
         # yardsticks: zero acceleration, and the untrained actor ("episode 0")
         self.reference = {"zero": self._score(ZeroPolicy()), "initial": self._score(self.policy())}
@@ -321,12 +324,14 @@ class BatchTrainer:
     def _record(self, episode: int, stats: dict[str, torch.Tensor], metrics: dict[str, list[dict]],
                 seconds: float) -> list[dict]:
         actor = self.learner.params[:, self.layout.actor_cols]
+        critic = self.learner.params[:, self.layout.critic_cols]
         for rule, score in self._rule_scores(metrics).items():
             b = self.best[rule]
             better = score < b["score"]
             b["score"] = torch.where(better, score, b["score"])
             b["episode"] = torch.where(better, episode + 1, b["episode"])
             b["actor"] = torch.where(better.unsqueeze(1), actor, b["actor"])
+            b["critic"] = torch.where(better.unsqueeze(1), critic, b["critic"])
         entries = []
         for k in range(self.K):
             n = int(stats["steps"][k])
@@ -355,6 +360,11 @@ class BatchTrainer:
         if rule == "last":
             return self.learner.params[:, self.layout.actor_cols]
         return self.best[rule]["actor"]
+
+    def _selected_critic_rows(self, rule: str) -> torch.Tensor:
+        if rule == "last":
+            return self.learner.params[:, self.layout.critic_cols]
+        return self.best[rule]["critic"]
 
     # --- TensorBoard and progress ----------------------------------------------------------------
     def _open_writers(self):
@@ -454,6 +464,8 @@ class BatchTrainer:
             g.set_state(s)
         self.history = [list(h) for h in state["history"]]
         self.best = {r: {key: t.clone() for key, t in b.items()} for r, b in state["best"].items()}
+        for b in self.best.values():  # a state saved before critics were kept: the current ones
+            b.setdefault("critic", self.learner.params[:, self.layout.critic_cols].clone())
         self.reference["initial"] = state["initial"]
 
     def save_state(self) -> Path:
@@ -473,6 +485,8 @@ class BatchTrainer:
                         "critic_action_history": self.cfg.critic_action_history},
             "selection": {"rule": rule, "episode": choices[rule], "choices": choices},
             "alternatives": actors,
+            # the kept episode's critic (flat columns of the critic table): where a retraining starts
+            "critic": {"params": self._selected_critic_rows(rule)[k:k + 1].clone(), "episode": choices[rule]},
             "history": self.history[k],
             "reference": {name: {split: m[k] for split, m in ref.items()} for name, ref in self.reference.items()},
             "driver": self.drivers[k], "seed": self.seeds[k], "episodes_done": self.episodes_done,
