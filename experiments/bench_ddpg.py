@@ -65,14 +65,15 @@ def dataset(n_agents: int, n_periods: int, length: int) -> Dataset:
 
 
 def ddpg_config(replay_start: int) -> DDPGConfig:
-    return DDPGConfig(name="ddpg_v", reward="speed", history=1, hidden=30, replay_start=replay_start)
+    # every period trained on (no selection slice), as the benchmark was first measured
+    return DDPGConfig(name="ddpg_v", reward="speed", history=1, hidden=30, replay_start=replay_start, selection="last")
 
 
 def time_ours(n_agents: int, replay_start: int, timed_steps: int, n_periods: int, length: int) -> dict:
     """Agent-steps/s of whole episodes run after every agent has passed replay start."""
     ds = dataset(n_agents, n_periods, length)
     trainer = BatchTrainer(ddpg_config(replay_start), ds.drivers, ds, seed=0,
-                           state_path=Path("/nonexistent/never-written.pt"), progress=False)
+                           state_path=Path("/nonexistent/never-written.pt"), progress=False, holdout=0.0)
     while int(trainer.steps.min()) < replay_start:  # random policy, filling the memory: not timed
         trainer.run_episode()
     steps, seconds, cpu = 0, 0.0, 0.0

@@ -66,8 +66,9 @@ def measure(keep: bool, periods: int, length: int, data: str | None, history: in
     K = len(drivers)
     replay_start = 300
     cfg = DDPGConfig(name="rt", history=history, hidden=hidden, episodes=2, replay_start=replay_start,
-                     max_agents_per_batch=K)
-    trainer = BatchTrainer(cfg, drivers, ds, 0, Path(os.devnull), progress=False)
+                     max_agents_per_batch=K, selection="last")
+    # every period trained on (no selection slice), as the benchmark was first measured
+    trainer = BatchTrainer(cfg, drivers, ds, 0, Path(os.devnull), progress=False, holdout=0.0)
     torch.set_flush_denormal(True)
     trainer._run_episode()  # fills the memory past replay start; updates begin
     r0, t0, c0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), time.process_time()
