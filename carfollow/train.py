@@ -3,6 +3,7 @@
     python -m carfollow.train model=ddpg_vrt driver=3
     python -m carfollow.train model=idm driver=all
     python -m carfollow.train -m model=ddpg_s,ddpg_v driver=0,1,2 seed=0,1 hydra/launcher=local
+    python -m carfollow.train model=ddpg_v driver=all seeds=[0,1,2]   # 3 seeds in one process
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
@@ -12,6 +13,8 @@ checkpoints. Both only when the job's fingerprint (settings, data content, code 
 :mod:`carfollow.fingerprint`) matches the one recorded: otherwise the job refuses, naming what
 changed (``force=true`` redoes it; ``redo_changed=true`` redoes changed jobs only). The folder is
 locked while the job runs; SIGTERM/SIGHUP stop it like Ctrl-C (its fit time is recorded).
+A job of several ``seeds`` (folder ``seeds-0-1-2``) writes each seed's ``models/``,
+``tb/`` and ``metrics.json`` to ``seed-<s>/`` inside it, and a ``metrics.json`` of all of them.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from . import fingerprint
-from .config import register_configs, reject_unknown_keys
+from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
 from .data.source import data_path, dataset_from_config
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
@@ -101,8 +104,22 @@ def slurm_job_id(env=None) -> str | None:
     return env.get("SLURM_JOB_ID")
 
 
+def job_seeds(cfg: DictConfig) -> list[int]:
+    """The job's seeds: ``seeds`` when given, else ``[seed]``."""
+    seeds = [int(s) for s in (cfg.get("seeds") or [cfg.seed])]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds={seeds}: a seed is listed twice")
+    return seeds
+
+
+def seed_dirs(out_dir: Path, seeds: list[int]) -> dict[int, Path]:
+    """Where each seed's results go: the job folder itself for one seed, else ``seed-<s>/`` in it."""
+    return {seeds[0]: out_dir} if len(seeds) == 1 else {s: out_dir / seed_folder(s) for s in seeds}
+
+
 def run(cfg: DictConfig, out_dir: Path) -> dict:
-    """The job, callable without Hydra's launcher (tests compose a config and call this)."""
+    """The job, callable without Hydra's launcher (tests compose a config and call this). With
+    several ``seeds`` it returns ``{"seeds": [...], "per_seed": {"<s>": <a one-seed result>}}``."""
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
     out_dir = Path(out_dir)
@@ -125,39 +142,61 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
 
     ds = dataset_from_config(cfg.data)
     drivers = resolve_drivers(ds, cfg.driver)
+    seeds = job_seeds(cfg)
+    folders = seed_dirs(out_dir, seeds)
     model_cfg = OmegaConf.to_object(model_node(cfg))
     kind = get_kind(model_cfg.kind)
-    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min",
+    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min%s",
              model_cfg.name, model_cfg.kind, len(drivers), ds.source, len(ds.select(drivers)),
-             ds.select(drivers).minutes)
-    task = FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=cfg.seed, out_dir=out_dir,
-                   log_dir=out_dir / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress)
+             ds.select(drivers).minutes, f", seeds {seeds}" if len(seeds) > 1 else "")
+    tasks = [FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=s, out_dir=folders[s],
+                     log_dir=folders[s] / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress,
+                     selection_holdout=float(cfg.selection_holdout)) for s in seeds]
     clock_path = out_dir / "fit_time.json"
     if force:  # a fresh start: no resuming from, or reusing, the old run's checkpoints
         clock_path.unlink(missing_ok=True)
-        for name in ("models", "train_state"):
-            shutil.rmtree(out_dir / name, ignore_errors=True)
+        for folder in {out_dir, *folders.values()}:
+            for name in ("models", "train_state"):
+                shutil.rmtree(folder / name, ignore_errors=True)
     with FitClock(clock_path) as clock:
-        checkpoints = kind.fit(task)
+        fitted = kind.fit_tasks(tasks, out_dir)
     fit_s = clock.this
-    scores = score_checkpoints(ds, checkpoints)
-    result = {
-        "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
-        "seed": cfg.seed, "fit_seconds": fit_s,
-        # with the invocations an interruption cut short (including work they lost)
-        "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
-        "checkpoints": {d: str(p) for d, p in checkpoints.items()},
-        "drivers": scores,
-        "slurm_job_id": slurm_job_id(),  # the job that finished it (None when not run by SLURM)
-        "fingerprint": fp,
-    }
-    for d, s in scores.items():
-        v = s["validation"]
-        if v:
-            log.info("%s %s: validation spacing RMSPE %.3f, speed RMSPE %.3f, collisions %d/%d",
-                     model_cfg.name, d, v["spacing_rmspe"], v["speed_rmspe"], v["collisions"], v["periods"])
+    results = {}
+    for s, checkpoints in zip(seeds, fitted):
+        scores = score_checkpoints(ds, checkpoints)
+        results[s] = {
+            "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
+            "seed": s, "selection_holdout": float(cfg.selection_holdout),
+            # a job of several seeds: each seed's share of the job's time
+            "fit_seconds": fit_s / len(seeds),
+            # with the invocations an interruption cut short (including work they lost)
+            "fit_seconds_all": (clock.before + fit_s) / len(seeds), "invocations": clock.invocations,
+            "checkpoints": {d: str(p) for d, p in checkpoints.items()},
+            "drivers": scores,
+            "slurm_job_id": slurm_job_id(),  # the job that finished it (None when not run by SLURM)
+            "fingerprint": fp,
+        }
+        for d, sc in scores.items():
+            v = sc["validation"]
+            if v:
+                log.info("%s %s seed %d: validation spacing RMSPE %.3f, speed RMSPE %.3f, collisions %d/%d",
+                         model_cfg.name, d, s, v["spacing_rmspe"], v["speed_rmspe"], v["collisions"], v["periods"])
+    if len(seeds) == 1:
+        result = results[seeds[0]]
+    else:
+        for s, r in results.items():
+            write_atomic(folders[s] / "metrics.json", json.dumps(r, indent=2))
+        result = {"model": model_cfg.name, "kind": model_cfg.kind, "seeds": seeds,
+                  "slurm_job_id": slurm_job_id(), "fingerprint": fp, "per_seed": {str(s): r for s, r in results.items()}}
     write_atomic(metrics_path, json.dumps(result, indent=2))  # written last: its presence means the job finished
     return result
+
+
+def per_seed_results(metrics: dict) -> dict[int, dict]:
+    """A job's ``metrics.json`` as ``{seed: one-seed result}``, for one seed or several."""
+    if "per_seed" in metrics:
+        return {int(s): r for s, r in metrics["per_seed"].items()}
+    return {int(metrics["seed"]): metrics}
 
 
 register_configs()

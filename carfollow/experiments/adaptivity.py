@@ -6,9 +6,10 @@ for completeness, on itself. As in the paper, the replay buffer starts empty, so
 split over ``workers`` processes (one trainer each); each retraining has its own id
 ``source>target`` so that its random streams differ from the others' and do not depend on the split.
 
-What the retrained agent starts from: the actor the source run kept (its selected episode) and
-the critic of the source run's last episode (the policy checkpoint holds only the actor; the
-critic is a training device). Target networks start as copies; Adam starts fresh.
+What the retrained agent starts from: the actor and the critic of the episode the source run kept
+(both in its policy checkpoint; for a checkpoint of an older version, which holds the actor only,
+the critic of the source run's last episode from its saved trainer state). Target networks start
+as copies; Adam and the replay memory start fresh.
 """
 
 from __future__ import annotations
@@ -46,28 +47,44 @@ def pick_runs(drivers: list[str], n_sources: int, seed: int) -> list[tuple[str, 
     return runs
 
 
+def _agent_rows(state: dict) -> list[tuple[str, int]]:
+    drivers = list(state["drivers"])
+    return list(zip(drivers, [int(s) for s in state.get("seeds", [state["seed"]] * len(drivers))]))
+
+
 def _source_train_state_path(policy_path: Path, driver: str) -> Path:
-    """The saved trainer state that trained ``driver`` (beside its policy checkpoint's folder)."""
-    folder = Path(policy_path).parent.parent / "train_state"
-    for path in sorted(folder.glob("*.pt")):
-        if driver in load_checkpoint(path)["state"]["drivers"]:
+    """The saved trainer state that trained ``driver`` with the policy's seed: the one the policy
+    checkpoint names, else the one beside its folder (a job of one seed) or its job's (several)."""
+    payload = load_checkpoint(policy_path)
+    agent = (driver, int(payload.get("seed", 0)))
+    named = Path(payload.get("train_state", {}).get("path", ""))
+    candidates = [named] if named.name else []
+    for folder in (Path(policy_path).parent.parent / "train_state", Path(policy_path).parent.parent.parent / "train_state"):
+        candidates += sorted(folder.glob("*.pt"))
+    for path in candidates:
+        if path.is_file() and agent in _agent_rows(load_checkpoint(path)["state"]):
             return path
-    raise FileNotFoundError(f"{folder}: no trainer state holds driver {driver!r}")
+    raise FileNotFoundError(f"{Path(policy_path).parent.parent}: no trainer state holds driver {driver!r} seed {agent[1]}")
 
 
 def _source_train_state(policy_path: Path, driver: str) -> tuple[dict, int]:
-    """The saved trainer state that trained ``driver``, and the driver's row in it."""
+    """The saved trainer state that trained ``driver`` (with the policy's seed), and its row in it."""
     state = load_checkpoint(_source_train_state_path(policy_path, driver))["state"]
-    return state, list(state["drivers"]).index(driver)
+    seed = int(load_checkpoint(policy_path).get("seed", 0))
+    return state, _agent_rows(state).index((driver, seed))
 
 
 def _load_source_weights(trainer: BatchTrainer, runs: list[tuple[str, str]], checkpoints: dict[str, str]) -> None:
     params = trainer.learner.params
     layout = trainer.layout
     for k, (source, _) in enumerate(runs):
-        state, row = _source_train_state(Path(checkpoints[source]), source)
-        params[k, layout.critic_cols] = state["learner"]["params"][row, layout.critic_cols]
-        selected = load_checkpoint(checkpoints[source])["state"]["actor"]
+        payload = load_checkpoint(checkpoints[source])
+        if "critic" in payload:  # the kept episode's critic, saved with its actor
+            params[k, layout.critic_cols] = payload["critic"]["params"][0]
+        else:  # a checkpoint of an older version: the source run's last critic
+            state, row = _source_train_state(Path(checkpoints[source]), source)
+            params[k, layout.critic_cols] = state["learner"]["params"][row, layout.critic_cols]
+        selected = payload["state"]["actor"]
         actor = mlp_views(params[:, layout.actor_cols], layout.actor)
         actor.W1[k].copy_(selected["hidden.weight"][0])
         actor.b1[k].copy_(selected["hidden.bias"][0])
@@ -120,9 +137,12 @@ def _retrain(runs: list[tuple[str, str]], ds: Dataset, checkpoints: dict[str, st
     periods = [replace(p, driver=f"{s}>{t}") for s, t in runs for p in ds.select(t).periods]
     data = Dataset(periods, name=ds.name, source=ds.source, dt=ds.dt)
     first = load_checkpoint(checkpoints[runs[0][0]])
-    model_cfg = replace(DDPGConfig(**first["ddpg_config"]), episodes=episodes,
+    # every retraining runs its episodes out (nothing is selected: Figure 10 draws the curves), on
+    # all of the target's calibration periods
+    saved = {k: v for k, v in first["ddpg_config"].items() if k in DDPGConfig.__dataclass_fields__}
+    model_cfg = replace(DDPGConfig(**saved), episodes=episodes, selection="last",
                         max_agents_per_batch=max(len(runs), 1), name=f"{first['ddpg_config']['name']}_adapt")
-    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=progress)
+    trainer = BatchTrainer(model_cfg, ids, data, seed, state_path, log_dir=log_dir, progress=progress, holdout=0.0)
     if not state_path.exists():
         _load_source_weights(trainer, runs, checkpoints)
         state_path.parent.mkdir(parents=True, exist_ok=True)
@@ -152,8 +172,9 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
     runs = pick_runs(ds.drivers, cfg.n_drivers, seed)
     # Reuse only what was trained from these source models (the selected actors and the critics
     # in their trainers' states): a re-fit source means a new start.
-    source_files = {Path(checkpoints[s]) for s, _ in runs} | {_source_train_state_path(Path(checkpoints[s]), s)
-                                                             for s, _ in runs}
+    source_files = {Path(checkpoints[s]) for s, _ in runs} | {
+        _source_train_state_path(Path(checkpoints[s]), s) for s, _ in runs
+        if "critic" not in load_checkpoint(checkpoints[s])}
     # and the data they retrain on, the seed, and the code (resumed states too must match these)
     sources = " ".join([fingerprint(sorted(source_files)), fp.data_digest(ds.source), f"seed={seed}",
                         fp.code_version()])

@@ -16,6 +16,7 @@ from typing import Any
 
 from ..data.dataset import Dataset
 from ..sim.simulator import Policy
+from .selection import DEFAULT_HOLDOUT, selection_split
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,9 @@ class FitTask:
     progress: bool = True
     """Show progress bars."""
     extra: dict = field(default_factory=dict)
+    selection_holdout: float = DEFAULT_HOLDOUT
+    """Share of each driver's calibration periods held out for selection and early stopping, the
+    same for every kind of a run (:mod:`carfollow.models.selection`); 0 holds out nothing."""
 
     def checkpoint_path(self, driver: str) -> Path:
         return self.out_dir / "models" / f"{safe_name(driver)}.pt"
@@ -66,6 +70,12 @@ class FitTask:
             if not g:
                 raise ValueError(f"{self.data.source}: driver {d!r} has no calibration periods")
         return groups
+
+
+    def selection_split(self, driver: str) -> tuple[list, list]:
+        """The driver's (periods to fit on, held-out selection slice), for kinds that select or
+        stop early; a driver without calibration periods is an error."""
+        return selection_split(self.calibration_periods([driver])[0], self.selection_holdout)
 
 
 def driver_seed(seed: int, driver: str) -> int:
@@ -92,6 +102,20 @@ class ModelKind:
     required: tuple[str, ...] = ()
     """Dotted keys ``load`` reads (``"state.params"``), checked first so that a foreign or older
     checkpoint gets an error naming the missing ones instead of a bare KeyError."""
+    fit_many: Callable[[list[FitTask], Path], list[dict[str, Path]]] | None = None
+    """``fit_many(tasks, state_dir)`` fits several tasks that differ only in seed (and output
+    folder) in one go, e.g. the DDPG lockstep trainer over drivers x seeds, keeping any shared
+    training state under ``state_dir``; each task's result must equal ``fit(task)``'s. None: the
+    tasks are fitted one after the other."""
+    uses_seed: bool = True
+    """False for kinds whose fit does not depend on the seed (Loess, zero): a run with several
+    seeds fits them once and reuses the fit for every seed."""
+
+    def fit_tasks(self, tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
+        """``[fit(t) for t in tasks]``, batched through ``fit_many`` where the kind has one."""
+        if self.fit_many is not None and len(tasks) > 1:
+            return self.fit_many(tasks, state_dir)
+        return [self.fit(t) for t in tasks]
 
 
 KINDS: dict[str, ModelKind] = {}
