@@ -181,14 +181,14 @@ def test_reproduce_refuses_a_folder_with_another_runs_report(tmp_path):
     claim_folder(cfg, tmp_path, "digest-a")
     (tmp_path / "REPORT.md").write_text("run a")
     claim_folder(OmegaConf.merge(cfg, {"threads": 2}), tmp_path, "digest-a")  # the same run: fine
-    with pytest.raises(RuntimeError, match=r"(?s)another run.*seed: 0 -> 1.*overwrite=true"):
-        claim_folder(OmegaConf.merge(cfg, {"seed": 1}), tmp_path, "digest-a")
+    with pytest.raises(RuntimeError, match=r"(?s)another run.*seeds: .*-> .*5.*overwrite=true"):
+        claim_folder(OmegaConf.merge(cfg, {"seeds": [5]}), tmp_path, "digest-a")
     with pytest.raises(RuntimeError, match="data content"):
         claim_folder(cfg, tmp_path, "digest-b")
-    claim_folder(OmegaConf.merge(cfg, {"seed": 1, "overwrite": True}), tmp_path, "digest-a")
+    claim_folder(OmegaConf.merge(cfg, {"seeds": [5], "overwrite": True}), tmp_path, "digest-a")
     (tmp_path / "stages" / "run.json").unlink()  # a report nobody can vouch for is another run's too
     with pytest.raises(RuntimeError, match="another run"):
-        claim_folder(OmegaConf.merge(cfg, {"seed": 1}), tmp_path, "digest-a")
+        claim_folder(OmegaConf.merge(cfg, {"seeds": [5]}), tmp_path, "digest-a")
 
 
 # --- 5. key columns and row numbers ----------------------------------------------------------------
