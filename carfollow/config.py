@@ -6,11 +6,13 @@ misspelt key (``model.gama=0.5``) is an error, not a silently ignored setting.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 
 
 @dataclass
@@ -59,6 +61,16 @@ class DataConfig:
     """Warn when spacing departs from integrated relative speed by more than this RMS (m)."""
     report_suffix: str = ""
     """Appended to the report folder name (``reports/<profile><suffix>``) for non-default data."""
+    split_seed: int = 0
+    """Seed of the random calibration/validation split of a file that carries none (docs/data.md)."""
+    calibration_fraction: float = 0.7
+    """Share of each driver's periods drawn for calibration when the file carries no split (a native
+    table without a ``split`` column; of an event file's events when it is named neither
+    ``val*`` nor ``test*``); the paper's 70/30."""
+    allow_pickle: bool = True
+    """Read ``.npy`` event files that hold pickled objects (object arrays of events, dicts of
+    arrays; e.g. the TransFollower files). Unpickling can run code from the file: only for files
+    you trust (each one is logged); false refuses them with an error naming the file."""
 
 
 @dataclass
@@ -67,8 +79,9 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: Any = MISSING
     """The model group: one of ``conf/model/*.yaml``."""
-    driver: str = "0"
-    """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job)."""
+    driver: str = "all"
+    """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job;
+    the default, so that a multi-driver file is never quietly reduced to its first driver)."""
     seed: int = 0
     """Seed of every random stream of the job."""
     threads: int = 1
@@ -132,11 +145,22 @@ class ReproduceConfig:
     """Progress bars in the calibration jobs."""
 
 
+def custom_data_name(path: str) -> str:
+    """``custom-<file stem>-<8 hex digits of the resolved path's hash>``: the default ``data.name``
+    of ``data=custom``, so that two files never share an output or report folder."""
+    resolved = Path(path).expanduser().resolve()
+    stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in resolved.stem) or "data"
+    return f"custom-{stem}-{hashlib.sha256(str(resolved).encode()).hexdigest()[:8]}"
+
+
 def register_configs() -> ConfigStore:
-    """Store the schemas: ``train_schema``, ``data/schema`` and ``model/<kind>_schema``."""
+    """Store the schemas: ``train_schema``, ``data/schema`` and ``model/<kind>_schema``; register
+    the ``carfollow.data_name`` resolver (conf/data/custom.yaml)."""
     from .models import KINDS, load_all
 
     load_all()
+    if not OmegaConf.has_resolver("carfollow.data_name"):
+        OmegaConf.register_new_resolver("carfollow.data_name", custom_data_name)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="reproduce_schema", node=ReproduceConfig)

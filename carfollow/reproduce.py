@@ -113,6 +113,7 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
             "calibration": {d: per_driver[d]["calibration"] for d in drivers if d in per_driver},
             "intra_mean": {},
             "checkpoints": entry["checkpoints"],
+            "diagnostics": entry.get("diagnostics", {}),
         }
         for metric in ("spacing_rmspe", "speed_rmspe"):
             mean, std = validation.intra_summary(per_driver, metric)

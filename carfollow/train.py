@@ -25,7 +25,7 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .ledger import FitClock, write_atomic
-from .models import FitTask, get_kind, load_policy
+from .models import FitTask, get_kind, load_checkpoint, load_policy
 from .runtime import prepare_process
 from .sim.scoring import score_policy
 
@@ -56,6 +56,16 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
     return scores
 
 
+def checkpoint_diagnostics(checkpoints: dict[str, Path]) -> dict[str, dict]:
+    """What each fitter flagged about its fit (e.g. IDM parameters pinned at a bound), per driver."""
+    out = {}
+    for driver, path in checkpoints.items():
+        diag = load_checkpoint(path).get("diagnostics")
+        if diag:
+            out[driver] = diag
+    return out
+
+
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The job, callable without Hydra's launcher (tests compose a config and call this)."""
     prepare_process(cfg.threads)
@@ -76,9 +86,10 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         model_node = OmegaConf.merge(cfg.model, tweaks[cfg.model.kind])
     model_cfg = OmegaConf.to_object(model_node)
     kind = get_kind(model_cfg.kind)
-    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min",
-             model_cfg.name, model_cfg.kind, len(drivers), ds.source, len(ds.select(drivers)),
-             ds.select(drivers).minutes)
+    cal, val = (ds.select(drivers, split=s) for s in ("calibration", "validation"))
+    log.info("fitting %s (%s) on %d driver(s) of %s: %d calibration periods (%.0f min) to fit on; "
+             "%d validation periods (%.0f min) held out for scoring", model_cfg.name, model_cfg.kind,
+             len(drivers), ds.source, len(cal), cal.minutes, len(val), val.minutes)
     task = FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=cfg.seed, out_dir=out_dir,
                    log_dir=out_dir / "tb", config_yaml=config_yaml, force=cfg.force, progress=cfg.progress)
     clock_path = out_dir / "fit_time.json"
@@ -93,9 +104,14 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
         "seed": cfg.seed, "fit_seconds": fit_s,
         # with the invocations an interruption cut short (including work they lost)
         "fit_seconds_all": clock.before + fit_s, "invocations": clock.invocations,
+        # both times are the whole job's, all its drivers together (batched kinds fit them at once)
+        "fit_seconds_scope": "job", "fit_drivers": len(drivers),
         "checkpoints": {d: str(p) for d, p in checkpoints.items()},
         "drivers": scores,
     }
+    diagnostics = checkpoint_diagnostics(checkpoints)
+    if diagnostics:
+        result["diagnostics"] = diagnostics
     for d, s in scores.items():
         v = s["validation"]
         if v:

@@ -5,7 +5,7 @@ defaults:
   - model: ddpg_v
   - _self_
 
-driver: "0"
+driver: all
 seed: 0
 threads: 1
 

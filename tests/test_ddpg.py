@@ -79,6 +79,8 @@ def assert_histories_close(h1, h2):
     # b reaches replay start only in episode 2: it idles, never having stepped, while a and c learn
     {"period_order": "shuffle", "history": 3, "critic_action_history": True, "selection": "honest",
      "honest_holdout": 1, "reward": "spacing", "warmup_policy": "ou", "replay_start": 100},
+    # a and c (4 and 5 periods) draw 3 per episode, b (3) trains on all of them
+    {"periods_per_episode": 3, "period_order": "shuffle"},
 ])
 def test_agents_trained_together_equal_agents_trained_alone(data, tmp_path, overrides):
     drivers = ["a", "b", "c"]
@@ -489,3 +491,69 @@ def test_variants_compose_and_train_through_the_entry_point(data, tmp_path, mode
     assert result["drivers"]["a"]["validation"]["periods"] == 2
     policy = load_policy(result["checkpoints"]["a"])
     assert policy.history == cfg.model.history
+
+
+# --- pooled drivers: an episode is a draw of periods_per_episode -----------------------------------
+@pytest.fixture(scope="module")
+def pool() -> Dataset:
+    return Dataset(make_periods("pool", 9, 2, 30, 5))
+
+
+def test_pooled_episodes_draw_without_replacement_from_their_own_stream(pool, tmp_path):
+    tr = trainer(pool, ["pool"], tmp_path, episodes=3, periods_per_episode=4)
+    tr.run(resume=False)
+    drawn = [e["drawn_periods"] for e in tr.history[0]]
+    assert all(len(d) == 4 and len(set(d)) == 4 and d == sorted(d) and set(d) <= set(range(9)) for d in drawn)
+    assert len({tuple(d) for d in drawn}) > 1  # a fresh draw every episode
+    assert [e["steps"] for e in tr.history[0]] == [4 * 29] * 3  # each 30-sample period: 29 steps
+    # the draw is the episode generator's and no other stream's: the draws alone reproduce it
+    g = torch.Generator().manual_seed(tr.gens["episode"][0].initial_seed())
+    assert drawn == [sorted(torch.randperm(9, generator=g)[:4].tolist()) for _ in range(3)]
+    # ... and no other stream is shifted: a run that draws nothing starts from the same weights,
+    # exploration and minibatch numbers
+    fresh = trainer(pool, ["pool"], tmp_path / "fresh", episodes=1, periods_per_episode=4)
+    whole = trainer(pool, ["pool"], tmp_path / "whole", episodes=1, periods_per_episode=0)
+    assert torch.equal(fresh.learner.params, whole.learner.params)
+    assert torch.equal(fresh.explore.block, whole.explore.block) and torch.equal(fresh.replay.block, whole.replay.block)
+
+
+def test_drivers_with_at_most_periods_per_episode_train_as_before(data, tmp_path):
+    """The default (70) never draws for a driver with 70 periods or fewer: bitwise the run of 0 (all)."""
+    default = trainer(data, ["a", "c"], tmp_path / "default", episodes=2, period_order="shuffle")
+    default.run(resume=False)
+    everything = trainer(data, ["a", "c"], tmp_path / "all", episodes=2, period_order="shuffle",
+                         periods_per_episode=0)
+    everything.run(resume=False)
+    assert default.cfg.periods_per_episode == 70
+    assert torch.equal(default.learner.params, everything.learner.params)
+    assert strip_timing(default.history) == strip_timing(everything.history)
+    assert not any("drawn_periods" in e for h in default.history for e in h)
+
+
+def test_pooled_run_resumes_bit_for_bit(pool, tmp_path):
+    full = trainer(pool, ["pool"], tmp_path / "full", episodes=3, periods_per_episode=4)
+    full.run(resume=False)
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_one(tr, episode):
+        if episode == 1:
+            raise Killed
+
+    cut = trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
+    cut.on_episode = kill_after_one
+    with pytest.raises(Killed):
+        cut.run(resume=True)
+    resumed = trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
+    resumed.run(resume=True)
+    assert torch.equal(full.learner.params, resumed.learner.params)
+    assert torch.equal(full.buffer.table, resumed.buffer.table)
+    assert strip_timing(full.history) == strip_timing(resumed.history)
+    # a state saved before the key existed (no draw stream) is not continued with draws
+    state = torch.load(tmp_path / "cut" / "state.pt", weights_only=True)
+    state["state"].pop("episode_draw")
+    state["state"]["episodes_done"] = 1
+    torch.save(state, tmp_path / "cut" / "state.pt")
+    with pytest.raises(ValueError, match="periods_per_episode=0"):
+        trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4).run(resume=True)

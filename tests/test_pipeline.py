@@ -89,8 +89,11 @@ def test_submitit_local_launcher(tmp_path):
            f"data.path={data}", f"paths.root={tmp_path}/out", "hydra/launcher=submitit_local",
            "hydra.launcher.timeout_min=5"]
     subprocess.run(cmd, check=True, capture_output=True, cwd=tmp_path)
+    from carfollow.config import custom_data_name
+
     for d in ("a", "b"):
-        m = json.loads((tmp_path / "out" / "custom" / "zero" / f"driver-{d}" / "seed-0" / "metrics.json").read_text())
+        folder = tmp_path / "out" / custom_data_name(str(data)) / "zero" / f"driver-{d}" / "seed-0"
+        m = json.loads((folder / "metrics.json").read_text())
         assert m["drivers"][d]["validation"]["periods"] == 1
 
 

@@ -72,5 +72,8 @@ def test_cli_writes_only_below_paths_root(tmp_path):
            f"paths.root={tmp_path}/out", "driver=a"]
     subprocess.run(cmd, check=True, cwd=cwd, capture_output=True)
     assert list(cwd.iterdir()) == []  # nothing in the working directory
-    metrics = json.loads((tmp_path / "out" / "custom" / "zero" / "driver-a" / "seed-0" / "metrics.json").read_text())
+    from carfollow.config import custom_data_name  # data=custom names its folder after the file
+
+    folder = tmp_path / "out" / custom_data_name(str(data)) / "zero" / "driver-a" / "seed-0"
+    metrics = json.loads((folder / "metrics.json").read_text())
     assert metrics["drivers"]["a"]["calibration"]["periods"] == 3

@@ -6,12 +6,14 @@ Formats:
   ``dataset.parquet``/``dataset.csv``), documented in ``docs/data.md``;
 * ``ngsim_i80``: a folder with ``manifest.csv`` and one CSV per leader/follower pair, in feet;
 * ``transfollower``: ``.npy`` object arrays of T x 4 events (spacing, speed, relative speed,
-  leader speed), in metres, as used by TransFollower/FollowNet.
+  leader speed), in metres, as used by TransFollower/FollowNet; also a dict of arrays (a pickled
+  dict in a ``.npy``, or a MATLAB ``.mat`` file) whose ``states`` key holds such events.
 """
 
 from __future__ import annotations
 
 import logging
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +39,10 @@ FORMATS = ("native", "ngsim_i80", "transfollower")
 NGSIM_COLUMNS = ("t", "v_follower", "v_leader", "spacing")
 NGSIM_SPLITS = {"train": "calibration", "test": "validation"}
 TRANSFOLLOWER_SPLITS = {"val": "calibration", "test": "validation"}
+#: Columns of a T x 4 event (TransFollower / FollowNet order; SI units).
+EVENT_COLUMNS = ("spacing", "v_follower", "rel_speed", "v_leader")
+#: The key of a dict-of-arrays event file that holds the events.
+EVENT_KEY = "states"
 
 
 def detect_format(path: str | Path) -> str:
@@ -46,12 +52,12 @@ def detect_format(path: str | Path) -> str:
     if path.is_dir():
         if (path / "manifest.csv").exists():
             return "ngsim_i80"
-        if any(path.glob("*.npy")):
+        if any(path.glob("*.npy")) or any(path.glob("*.mat")):
             return "transfollower"
         if (path / "dataset.parquet").exists() or (path / "dataset.csv").exists():
             return "native"
         raise DataError(f"{path}: cannot tell the format of this folder (no manifest.csv, *.npy or dataset.*)")
-    if path.suffix == ".npy":
+    if path.suffix in (".npy", ".mat"):
         return "transfollower"
     if path.suffix in (".parquet", ".csv"):
         return "native"
@@ -59,14 +65,27 @@ def detect_format(path: str | Path) -> str:
 
 
 def load_dataset(path: str | Path, format: str = "auto", options: ValidationOptions | None = None,
-                 **kwargs) -> Dataset:
-    """Read any supported format (``auto`` detects it) into a validated dataset."""
+                 split_seed: int = 0, calibration_fraction: float = 0.7, allow_pickle: bool = True) -> Dataset:
+    """Read any supported format (``auto`` detects it) into a validated dataset.
+
+    ``split_seed`` and ``calibration_fraction`` draw the split of files that carry none (native
+    tables without a ``split`` column, event files not named ``val*``/``test*``); the NGSIM
+    manifest's split is fixed. ``allow_pickle=False`` refuses ``.npy`` files holding pickled
+    objects (event object arrays, dicts): unpickling can run code from the file.
+    """
     options = options or ValidationOptions()
+    if not 0.0 < calibration_fraction < 1.0:
+        raise ValueError(f"calibration_fraction={calibration_fraction} must be between 0 and 1 (data.calibration_fraction)")
     fmt = detect_format(path) if format in ("auto", None, "") else format
     if fmt not in FORMATS:
         raise ValueError(f"unknown data format {fmt!r}; expected one of {FORMATS} or 'auto'")
-    reader = {"native": read_native, "ngsim_i80": read_ngsim_i80, "transfollower": read_transfollower}[fmt]
-    ds = reader(Path(path), options, **kwargs)
+    split = {"split_seed": split_seed, "calibration_fraction": calibration_fraction}
+    if fmt == "native":
+        ds = read_native(Path(path), options, **split)
+    elif fmt == "ngsim_i80":
+        ds = read_ngsim_i80(Path(path), options)
+    else:
+        ds = read_transfollower(Path(path), options, allow_pickle=allow_pickle, **split)
     ds.meta.setdefault("format", fmt)
     return ds
 
@@ -187,20 +206,17 @@ def read_ngsim_i80(path: Path, options: ValidationOptions) -> Dataset:
 
 
 # --- TransFollower T x 4 arrays -------------------------------------------------------------------
-def read_transfollower(path: Path, options: ValidationOptions) -> Dataset:
-    files = sorted(path.glob("*.npy")) if path.is_dir() else [path]
+def read_transfollower(path: Path, options: ValidationOptions, allow_pickle: bool = True, split_seed: int = 0,
+                       calibration_fraction: float = 0.7) -> Dataset:
+    files = sorted([*path.glob("*.npy"), *path.glob("*.mat")]) if path.is_dir() else [path]
     periods = []
     for file in files:
         stem = file.stem.split("_")[0].lower()
-        split = TRANSFOLLOWER_SPLITS.get(stem, "calibration")
-        try:
-            events = np.load(file, allow_pickle=True)
-        except (ValueError, OSError, EOFError) as e:
-            raise DataError(f"{file}: not a readable .npy array ({e})") from None
-        if events.dtype != object:  # a single (N, T, 4) numeric block
-            events = list(events) if events.ndim == 3 else [events]
+        split = TRANSFOLLOWER_SPLITS.get(stem)
+        events = read_events(file, allow_pickle)
         if len(events) == 0:
             raise DataError(f"{file}: the file holds no events")
+        found = []
         for k, ev in enumerate(events):
             ev = np.asarray(ev, dtype=float)
             if ev.ndim != 2 or ev.shape[1] != 4:
@@ -210,14 +226,100 @@ def read_transfollower(path: Path, options: ValidationOptions) -> Dataset:
             bad = ~np.isfinite(ev)
             if bad.any():
                 r, c = np.argwhere(bad)[0]
-                name = ("spacing", "v_follower", "rel_speed", "v_leader")[c]
-                raise DataError(f"{where_event(file, k)}, column {name!r}, row {r}: NaN or infinite value")
-            p = Period(driver=f"{file.stem}:{k:04d}", period=f"{file.stem}:{k:04d}", split=split,
+                raise DataError(f"{where_event(file, k)}, column {EVENT_COLUMNS[c]!r}, row {r}: NaN or infinite value")
+            p = Period(driver=f"{file.stem}:{k:04d}", period=f"{file.stem}:{k:04d}", split=split or "calibration",
                        v_leader=ev[:, 3].copy(), v_follower=ev[:, 1].copy(), spacing=ev[:, 0].copy(),
                        source=source)
             check_period(p, options)
-            periods.append(p)
+            found.append(p)
+        if split is None:  # a file named neither val* nor test*: its events are split at random
+            log.info("%s: no split in the file name (val*/test*); drawing %.0f%% of its events for calibration "
+                     "(seed %d)", file, 100 * calibration_fraction, split_seed)
+            draw_event_splits(found, calibration_fraction, split_seed)
+        periods += found
     return finish(periods, str(path), "ngsim_transfollower", options)
+
+
+def draw_event_splits(periods: list[Period], calibration_fraction: float, seed: int) -> None:
+    """``calibration_fraction`` of the events of one file for calibration, the rest validation
+    (each event is its own driver, so :func:`assign_splits` per driver would keep them all)."""
+    order = np.random.default_rng(seed).permutation(len(periods))
+    n_cal = int(round(calibration_fraction * len(periods)))
+    for rank, i in enumerate(order):
+        periods[i].split = "calibration" if rank < n_cal else "validation"
+
+
+def read_events(file: Path, allow_pickle: bool = True) -> list:
+    """The T x 4 events of one file: a ``.npy`` numeric block ``(N, T, 4)`` or ``(T, 4)``, a
+    ``.npy`` object array of events, or a dict of arrays (a pickled dict in a ``.npy``, or a
+    ``.mat`` file) whose :data:`EVENT_KEY` entry holds them. Anything else is a ``DataError``
+    naming the file and what it holds."""
+    if file.suffix == ".mat":
+        payload = _load_mat(file)
+    else:
+        arr = _load_npy(file, allow_pickle)
+        if arr.dtype != object:
+            return _event_list(arr, file, "the array")
+        if arr.ndim != 0:
+            return list(arr.reshape(-1))
+        payload = arr.item()
+        if not isinstance(payload, dict):
+            raise DataError(f"{file}: holds one pickled {type(payload).__name__}, not events (an object array of "
+                            f"T x 4 arrays, an (N, T, 4) array, or a dict with key {EVENT_KEY!r})")
+    keys = [str(k) for k in payload if not str(k).startswith("__")]  # loadmat adds __header__ & co
+    if EVENT_KEY not in payload:
+        raise DataError(f"{file}: a dict of arrays with keys {keys}; the events must be under key {EVENT_KEY!r} "
+                        f"(each T x 4: {', '.join(EVENT_COLUMNS)}; docs/data.md), or convert the file to the "
+                        "package's table (docs/data.md)")
+    ignored = [k for k in keys if k != EVENT_KEY]
+    if ignored:
+        log.info("%s: reading the events of key %r; ignoring key(s) %s", file, EVENT_KEY, ignored)
+    return _event_list(payload[EVENT_KEY], file, f"key {EVENT_KEY!r}")
+
+
+def _event_list(x, file: Path, what: str) -> list:
+    if isinstance(x, (list, tuple)):  # events of different lengths
+        return [np.asarray(ev) for ev in x]
+    x = np.asarray(x)
+    if x.dtype == object:  # a list of events; MATLAB cell arrays arrive as (1, N) or (N, 1)
+        return [np.asarray(ev) for ev in x.reshape(-1)]
+    if x.ndim == 3:
+        return list(x)
+    if x.ndim == 2:
+        return [x]
+    raise DataError(f"{file}: {what} has shape {x.shape}; expected events T x 4, (N, T, 4) or a list of T x 4")
+
+
+def _load_npy(file: Path, allow_pickle: bool) -> np.ndarray:
+    try:
+        return np.load(file, allow_pickle=False)
+    except ValueError as e:
+        if "allow_pickle" not in str(e):
+            raise DataError(f"{file}: not a readable .npy array ({e})") from None
+    except (OSError, EOFError) as e:
+        raise DataError(f"{file}: not a readable .npy array ({e})") from None
+    if not allow_pickle:
+        raise DataError(f"{file}: holds pickled Python objects (an object array or a dict); unpickling can run code "
+                        "from the file, so it is refused: for a file you trust, set data.allow_pickle=true")
+    log.info("%s: unpickling the file's objects (only load files you trust; data.allow_pickle=false refuses)", file)
+    try:
+        return np.load(file, allow_pickle=True)
+    except (ValueError, OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError) as e:
+        raise DataError(f"{file}: not a readable .npy file ({type(e).__name__}: {e})") from None
+
+
+def _load_mat(file: Path) -> dict:
+    import scipy.io
+    from scipy.io.matlab import MatReadError
+
+    try:
+        return scipy.io.loadmat(file)
+    except NotImplementedError:
+        raise DataError(f"{file}: a MATLAB v7.3 (HDF5) file, which scipy cannot read; save it with "
+                        "save(..., '-v7') or convert it to the package's table (docs/data.md)") from None
+    except (MatReadError, ValueError, OSError, TypeError, IndexError, EOFError) as e:
+        # scipy reports a foreign or truncated file with whichever error its parser hits first
+        raise DataError(f"{file}: not a readable .mat file ({type(e).__name__}: {e})") from None
 
 
 def where_event(file: Path, k: int) -> str:

@@ -62,7 +62,8 @@ def dataset_from_config(cfg) -> Dataset:
         s = cfg.synth
         ensure_synthetic(path, s.drivers, s.periods, s.calibration, s.seed)
     opts = ValidationOptions(resample=cfg.resample, check_units=cfg.check_units, consistency_tol=cfg.consistency_tol)
-    ds = load_dataset(path, cfg.format, opts)
+    ds = load_dataset(path, cfg.format, opts, split_seed=cfg.split_seed, calibration_fraction=cfg.calibration_fraction,
+                      allow_pickle=cfg.allow_pickle)
     if cfg.pooled:
         ds = ds.pooled()
     ds = trim(ds, cfg.max_drivers, cfg.max_periods)

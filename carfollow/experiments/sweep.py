@@ -103,16 +103,26 @@ def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
 
 
 def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
-    """model -> {'drivers': {driver: {calibration, validation}}, 'checkpoints': {...}, 'fit_seconds': s}."""
+    """model -> {'drivers': {driver: {calibration, validation}}, 'checkpoints': {...}, 'fit_seconds': s,
+    'fit_jobs': n, 'fit_seconds_per_driver': s}.
+
+    ``fit_seconds`` is the model's job-seconds: the sum over its jobs of each job's own fit time,
+    every job counted once whatever the number of drivers it fits (a ``driver=all`` job's time
+    covers all its drivers together); ``fit_seconds_per_driver`` divides it by the drivers fitted."""
     out: dict[str, dict] = {}
     for job in jobs:
         path = job.folder(runs, data_name) / "metrics.json"
         if not path.exists():
             raise FileNotFoundError(f"{path}: the job {job} did not finish; see its log beside this path")
         m = json.loads(path.read_text())
-        entry = out.setdefault(job.model, {"kind": m["kind"], "drivers": {}, "checkpoints": {}, "fit_seconds": 0.0})
+        entry = out.setdefault(job.model, {"kind": m["kind"], "drivers": {}, "checkpoints": {}, "fit_seconds": 0.0,
+                                           "fit_jobs": 0})
         entry["drivers"].update(m["drivers"])
         entry["checkpoints"].update(m["checkpoints"])
+        entry.setdefault("diagnostics", {}).update(m.get("diagnostics", {}))
         # over all the job's invocations where recorded (a job resumed after an interruption)
         entry["fit_seconds"] += m.get("fit_seconds_all", m["fit_seconds"])
+        entry["fit_jobs"] += 1
+    for entry in out.values():
+        entry["fit_seconds_per_driver"] = entry["fit_seconds"] / max(len(entry["drivers"]), 1)
     return out

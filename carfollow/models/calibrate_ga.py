@@ -35,7 +35,7 @@ from ..data.dataset import Period, PeriodBatch
 from ..sim.metrics import squared_error_sum
 from ..sim.simulator import simulate
 from .checkpoint import save_checkpoint
-from .idm import PARAM_NAMES, IDMConfig, policy_from_config
+from .idm import PARAM_NAMES, IDMConfig, params_at_bounds, policy_from_config
 from .registry import FitTask, driver_seed
 
 log = logging.getLogger(__name__)
@@ -165,6 +165,8 @@ def check_config(cfg: IDMConfig) -> None:
     xl, xu = np.asarray(cfg.lower, dtype=float), np.asarray(cfg.upper, dtype=float)
     if not (xl > 0).all() or not (xu > xl).all():
         raise ValueError(f"IDM bounds must satisfy 0 < lower < upper, got lower={cfg.lower} upper={cfg.upper}")
+    if not 0.0 <= cfg.bound_margin < 0.5:
+        raise ValueError(f"idm.bound_margin must be in [0, 0.5), got {cfg.bound_margin}")
     for key, least in (("population", 2), ("max_generations", 1), ("stall_generations", 1), ("runs", 1),
                        ("lockstep", 1), ("workers", 1)):
         if getattr(cfg, key) < least:
@@ -327,9 +329,16 @@ def fit_idm(task: FitTask) -> dict:
         log.info("%s: best of %d GA runs: spacing RMSPE %.4f, %d collisions, params %s", driver, len(runs),
                  best.spacing_rmspe, best.collisions,
                  ", ".join(f"{n}={x:.3f}" for n, x in zip(PARAM_NAMES, best.params)))
+        at_bounds = params_at_bounds(best.params, cfg.lower, cfg.upper, cfg.bound_margin)
+        for b in at_bounds:
+            log.warning("%s: IDM parameter %s = %.4g ends at its %s bound %.4g (within %.0f %% of the range "
+                        "%s..%s): the data may want a value outside the search box (model.lower / model.upper)",
+                        driver, b["param"], b["value"], b["bound"], b["limit"], 100 * cfg.bound_margin,
+                        cfg.lower[PARAM_NAMES.index(b["param"])], cfg.upper[PARAM_NAMES.index(b["param"])])
         state = {"params": torch.as_tensor(best.params, dtype=torch.float64).reshape(1, -1),
                  "min_spacing": float(cfg.min_spacing), "max_deceleration": float(cfg.max_deceleration)}
         out[driver] = save_checkpoint(task.checkpoint_path(driver), "idm", state, task.config_yaml, param_names=list(PARAM_NAMES),
                                       fitness=best.fitness, spacing_rmspe=best.spacing_rmspe,
-                                      collisions=best.collisions, runs=[r.as_dict() for r in runs])
+                                      collisions=best.collisions, runs=[r.as_dict() for r in runs],
+                                      diagnostics={"at_bounds": at_bounds})
     return out

@@ -28,9 +28,15 @@ class IDMConfig:
     name: str = "idm"
     """Label used in reports and output folders."""
     lower: list[float] = field(default_factory=lambda: list(LOWER))
-    """Lower bounds of (v0 m/s, T s, a_max m/s^2, b_comf m/s^2, beta, s0 m) (NOTES item 8)."""
+    """Lower bounds of the GA's search box for (v0 m/s, T s, a_max m/s^2, b_comf m/s^2, beta, s0 m):
+    1, 0.1, 0.1, 0.1, 1, 0.1. Source: the bounds of the paper's authors' later public IDM
+    calibration code (../shared/paper/NOTES.md item 8); the paper itself gives none."""
     upper: list[float] = field(default_factory=lambda: list(UPPER))
-    """Upper bounds, same order."""
+    """Upper bounds, same order and source: 41.7 (150 km/h), 5, 5, 5, 10, 10."""
+    bound_margin: float = 0.01
+    """A calibrated parameter within this fraction of its bound range (upper - lower) of either
+    bound is reported (log warning, the checkpoint's and metrics.json's ``diagnostics``, the
+    report): the GA pinned it there, so the data may want a value outside the box."""
     population: int = 300
     """GA population size (paper: 300)."""
     max_generations: int = 300
@@ -138,6 +144,18 @@ class IDMPolicy:
         terms.addcmul_(ratio, ratio)  # + (s* / S)^2
         acc = torch.addcmul(a, a, terms, value=-1.0)  # Eq. 1
         return acc.clamp_min_(-self.max_deceleration), None
+
+
+def params_at_bounds(params, lower, upper, margin: float = 0.01) -> list[dict]:
+    """The parameters of one calibrated set within ``margin`` of their bound range of a bound:
+    ``[{"param", "value", "bound": "lower"|"upper", "limit"}]``, in :data:`PARAM_NAMES` order."""
+    out = []
+    for name, x, lo, hi in zip(PARAM_NAMES, (float(v) for v in params), lower, upper):
+        tol = margin * (float(hi) - float(lo))
+        for side, limit in (("lower", float(lo)), ("upper", float(hi))):
+            if abs(x - limit) <= tol:
+                out.append({"param": name, "value": x, "bound": side, "limit": limit})
+    return out
 
 
 def policy_from_config(params: torch.Tensor, cfg: IDMConfig) -> IDMPolicy:

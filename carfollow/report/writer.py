@@ -27,6 +27,10 @@ PAPER_TABLE1 = {
 PAPER_DDPGVRT = {"spacing_rmspe": 0.18, "speed_rmspe": 0.05}
 PAPER_TABLE4 = {"aggressive": {"aggressive": 0.1984, "conservative": 0.2398},
                 "conservative": {"aggressive": 0.2705, "conservative": 0.2259}}
+#: FollowNet (Chen et al., Sci. Data 10:828, 2023), NGSIM test set: spacing MSE (m^2) and
+#: collisions per thousand events, as published (../shared/data/README.md).
+FOLLOWNET_NGSIM = {"GHR": (62.18, 0.0), "IDM": (54.97, 0.0), "NN": (29.00, 3.46), "LSTM": (23.86, 17.30),
+                   "DDPG": (46.93, 0.0)}
 TABLE1_ROWS = [("gap", "Space gap (m)"), ("speed", "Speed (m/s)"), ("abs_rel_speed", "Abs. relative speed (m/s)"),
                ("time_gap", "Time gap (s)"), ("abs_acc", "Abs. acceleration (m/s²)"),
                ("stopped_fraction", "Stopped fraction")]
@@ -87,6 +91,48 @@ def headline_md(results: dict) -> str:
                      f"{cell(xm, 'spacing_rmspe')} | {cell(xm, 'speed_rmspe')} | "
                      f"{c['validation']}/{c['validation_periods']} | {r['fit_seconds']:.0f} |")
     return "\n".join(lines)
+
+
+def bounds_md(results: dict) -> str:
+    """Calibrated parameters that ended at a bound of their search box (IDM), one line each."""
+    lines = []
+    for m, r in results["models"].items():
+        for driver, diag in sorted((r.get("diagnostics") or {}).items()):
+            for b in diag.get("at_bounds", []):
+                lines.append(f"- {F.label(m)}, driver {driver}: {b['param']} = {b['value']:.4g} at its {b['bound']} "
+                             f"bound {b['limit']:g}")
+    if not lines:
+        return ""
+    return "\n".join(["Parameters the calibration left at a bound of their search box (within 1 % of the range by "
+                      "default, `model.bound_margin`); the data may want a value outside it (`model.lower`, "
+                      "`model.upper`):", "", *lines])
+
+
+def real_data_md(results: dict) -> str:
+    """Spacing MSE (m^2) and collisions per thousand events, the figures car-following benchmarks
+    report, with FollowNet's published NGSIM numbers as a labelled reference."""
+    rows = []
+    for m, r in results["models"].items():
+        intra = list(r.get("intra", {}).values())
+        samples = [s.get("samples") for s in intra]
+        if intra and all(samples):  # pooled over every validation sample of every driver
+            mse = sum(s["spacing_mse"] * n for s, n in zip(intra, samples)) / sum(samples)
+        else:
+            mse = intra[0]["spacing_mse"] if len(intra) == 1 else None
+        c = r["collisions"]
+        per_k = 1000.0 * c["validation"] / c["validation_periods"] if c["validation_periods"] else None
+        rows.append(f"| {F.label(m)} | {_f(mse, 2)} | {_f(per_k, 2)} | {c['validation']}/{c['validation_periods']} |")
+    ref = [f"| {name} | {mse:.2f} | {coll:.2f} |" for name, (mse, coll) in FOLLOWNET_NGSIM.items()]
+    return "\n".join([
+        "Spacing MSE is the per-sample mean of the squared spacing error over every validation sample of every "
+        "event pooled (as FollowNet computes its test MSE); collisions per thousand validation events count the "
+        "events in which the simulated spacing reached 0.", "",
+        "| Model (this run) | spacing MSE, m² | collisions per 1000 events | collisions |", "|---|---|---|---|", *rows, "",
+        "Reference, not a like-for-like comparison: FollowNet's published NGSIM test results (Chen et al., "
+        "Sci. Data 10:828, 2023). Their calibration (training) split is larger than the calibration events "
+        "used here (with the TransFollower files: the `val` events, FollowNet's train split being unavailable; "
+        "with NGSIM I-80: 100 pairs), and their events are extracted and simulated by their own code.", "",
+        "| Model (FollowNet, NGSIM) | spacing MSE, m² | collisions per 1000 events |", "|---|---|---|", *ref])
 
 
 def table4_md(t4: dict | None) -> str:
@@ -194,6 +240,11 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         headline_md(results),
         "",
     ]
+    at_bounds = bounds_md(results)
+    if at_bounds:
+        lines += [at_bounds, ""]
+    if d["name"] != "synthetic":
+        lines += ["## Spacing MSE and collisions (the car-following benchmarks' figures)", "", real_data_md(results), ""]
     if "fig7" in figs:
         lines += [f"![Figure 7]({figs['fig7']})", ""]
     lines += ["## What this run supports", ""]

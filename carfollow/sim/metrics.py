@@ -10,7 +10,8 @@ import torch
 
 from .simulator import Rollout
 
-METRICS = ("spacing_rmspe", "speed_rmspe", "spacing_mse", "speed_mse", "collision_rate", "collisions", "periods")
+METRICS = ("spacing_rmspe", "speed_rmspe", "spacing_mse", "speed_mse", "collision_rate", "collisions", "periods",
+           "samples")
 
 
 def pooled_rmspe(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=(-2, -1)) -> torch.Tensor:
@@ -60,7 +61,9 @@ def evaluate(rollout: Rollout, per_period: bool = False) -> dict[str, torch.Tens
     """Per-model metrics ``(M,)`` (or ``(M, P)`` with ``per_period=True``) of a rollout.
 
     ``collision_rate`` is the fraction of real (non-padding) periods in which the simulated
-    spacing reached zero or below.
+    spacing reached zero or below. ``spacing_mse`` / ``speed_mse`` are per-sample means over every
+    sample of the evaluated periods pooled (FollowNet's test MSE); ``samples`` counts those
+    samples, so that MSEs of several sets pool as a ``samples``-weighted mean.
     """
     obs = rollout.observed
     dims = (-1,) if per_period else (-2, -1)
@@ -72,6 +75,7 @@ def evaluate(rollout: Rollout, per_period: bool = False) -> dict[str, torch.Tens
         "spacing_mse": masked_mse(rollout.spacing, obs.spacing, obs.mask, dims),
         "speed_mse": masked_mse(rollout.speed, obs.v_follower, obs.mask, dims),
     }
+    out["samples"] = obs.mask.sum(dim=dims).to(torch.long).expand_as(out["spacing_mse"])
     if per_period:
         out["collisions"] = collisions.to(torch.long)
         out["periods"] = real.to(torch.long)
@@ -86,7 +90,7 @@ def evaluate(rollout: Rollout, per_period: bool = False) -> dict[str, torch.Tens
 def summarize(metrics: dict[str, torch.Tensor]) -> list[dict[str, float]]:
     """Per-model metrics as plain floats, one dict per model, for logs and JSON."""
     n = next(iter(metrics.values())).shape[0]
-    return [{k: (int(v[i]) if k in ("collisions", "periods") else float(v[i])) for k, v in metrics.items()}
+    return [{k: (int(v[i]) if k in ("collisions", "periods", "samples") else float(v[i])) for k, v in metrics.items()}
             for i in range(n)]
 
 

@@ -96,6 +96,15 @@ class DDPGConfig:
     ``honest_holdout`` calibration periods, which are then not trained on) or ``last``."""
     honest_holdout: int = 10
     """Calibration periods held out (the last ones, in data order) for ``selection: honest``."""
+    periods_per_episode: int = 70
+    """Training periods per episode for a driver holding more than this many (pooled data: one
+    driver for every NGSIM pair): each episode is a fresh draw of this many of the driver's
+    training periods, without replacement within the episode, from the agent's own ``episode``
+    generator (then laid out in data order, or shuffled by ``period_order``), so that an episode
+    costs about what a paper driver's costs (70 calibration periods) whatever the pool size. A
+    driver with at most this many training periods (every synthetic driver: 70, or 60 with
+    ``selection: honest``) trains on all of them every episode and draws nothing, bit for bit as
+    before the key existed. 0: always every training period (docs/deviations.md)."""
 
     # --- execution ------------------------------------------------------------------------------
     max_agents_per_batch: int = 20
@@ -137,6 +146,7 @@ def check_config(cfg: DDPGConfig) -> DDPGConfig:
     need(cfg.honest_holdout >= 1 or cfg.selection != "honest",
          f"selection=honest needs honest_holdout >= 1, got {cfg.honest_holdout}")
     need(cfg.critic_weight_decay >= 0, f"critic_weight_decay={cfg.critic_weight_decay} must be >= 0")
+    need(cfg.periods_per_episode >= 0, f"periods_per_episode={cfg.periods_per_episode} must be >= 0 (0: all)")
     need(cfg.max_agents_per_batch >= 1, f"max_agents_per_batch={cfg.max_agents_per_batch} must be >= 1")
     need(cfg.noise_block >= 1, f"noise_block={cfg.noise_block} must be >= 1")
     return cfg

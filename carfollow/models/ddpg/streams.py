@@ -1,7 +1,8 @@
 """Per-agent random streams, drawn a block at a time.
 
 Each agent owns one ``torch.Generator`` per purpose (initial weights, exploration, minibatch
-indices, period order), seeded from ``driver_seed(seed, driver)``, so an agent draws the same
+indices, period order, the draw of an episode's periods from a pooled driver), seeded from
+``driver_seed(seed, driver)``, so an agent draws the same
 numbers whether it trains alone or with 19 others. Drawing one number per agent per step would
 cost K generator calls on the hot path; instead each agent draws a fixed-size block and consumes
 it one entry per step it actually takes. Refills happen per agent when its own block runs out,
@@ -19,7 +20,8 @@ import torch
 
 from ..registry import driver_seed
 
-PURPOSES = ("init", "explore", "replay", "order")
+#: Each purpose's generator is seeded on its own, so adding one never shifts another's numbers.
+PURPOSES = ("init", "explore", "replay", "order", "episode")
 
 
 def agent_generators(seed: int, drivers: Sequence[str]) -> dict[str, list[torch.Generator]]:

@@ -1,7 +1,8 @@
 """The Section 5.4 protocol for K agents trained together in lockstep.
 
 Per agent (one driver): an episode is the driver's training periods simulated in sequence
-(data order, or shuffled per episode by the agent's own generator); for the first
+(data order, or shuffled per episode by the agent's own generator; a driver holding more than
+``periods_per_episode`` of them, as pooled data does, draws that many afresh each episode); for the first
 ``replay_start`` environment steps the agent acts randomly and does not learn, then it makes
 one update per step (Algorithm 1). After every episode its deterministic actor is scored on the
 training periods ("calibration"), the validation periods and, for ``selection: honest``, the
@@ -157,6 +158,7 @@ class BatchTrainer:
                              cfg.reward_floor, cfg.collision_penalty, cfg.max_acc)
         self.steps = torch.zeros(K, dtype=torch.long)  # environment steps taken, per agent, whole run
         self.episodes_done = 0
+        self._drawn: list[list[int] | None] = [None] * K  # the current episode's draw, per agent
         self.history: list[list[dict]] = [[] for _ in range(K)]
         actor = self.learner.params[:, self.layout.actor_cols]
         self.best = {r: {"actor": actor.clone(), "score": torch.full((K,), math.inf, dtype=torch.float64),
@@ -187,10 +189,30 @@ class BatchTrainer:
         return DDPGPolicy(as_batched_mlp(self.learner.nets.actor), self.cfg.history, self.cfg.max_acc)
 
     # --- one episode -----------------------------------------------------------------------------
+    def _draws(self) -> list[bool]:
+        """Per agent: whether its episodes are draws of ``periods_per_episode`` of its training periods."""
+        n = self.cfg.periods_per_episode
+        return [0 < n < len(a.train) for a in self.agents]
+
     def _orders(self) -> list[list[int]] | None:
-        if self.cfg.period_order == "data":
+        """Each agent's periods of the coming episode, as indices into its training periods: a
+        draw without replacement (pooled drivers only, see ``periods_per_episode``; kept in data
+        order), then the episode's order. ``None``: every period, in data order."""
+        draws = self._draws()
+        self._drawn = [None] * self.K
+        if self.cfg.period_order == "data" and not any(draws):
             return None
-        return [torch.randperm(len(a.train), generator=g).tolist() for a, g in zip(self.agents, self.gens["order"])]
+        orders = []
+        for k, (a, draw) in enumerate(zip(self.agents, draws)):
+            idx = list(range(len(a.train)))
+            if draw:
+                idx = sorted(torch.randperm(len(idx), generator=self.gens["episode"][k])
+                             [:self.cfg.periods_per_episode].tolist())
+                self._drawn[k] = idx
+            if self.cfg.period_order == "shuffle":
+                idx = [idx[i] for i in torch.randperm(len(idx), generator=self.gens["order"][k]).tolist()]
+            orders.append(idx)
+        return orders
 
     def _masks(self) -> _Masks:
         """Who acts, who still explores randomly, who learns, from the current counters."""
@@ -297,6 +319,7 @@ class BatchTrainer:
             b["episode"] = torch.where(better, episode + 1, b["episode"])
             b["actor"] = torch.where(better.unsqueeze(1), actor, b["actor"])
         entries = []
+        drawn = self._drawn
         for k in range(self.K):
             n = int(stats["steps"][k])
             e = {"episode": episode + 1, "steps": n, "total_steps": int(self.steps[k]),
@@ -304,6 +327,8 @@ class BatchTrainer:
                  "train_collisions": int(stats["collisions"][k]), "updates": int(stats["updates"][k]),
                  "critic_loss": float(stats["critic_loss"][k]), "actor_loss": float(stats["actor_loss"][k]),
                  "q_mean": float(stats["q_mean"][k]), "seconds": seconds}
+            if drawn[k] is not None:  # which training periods this episode drew (pooled drivers)
+                e["drawn_periods"] = list(drawn[k])
             for split, per_agent in metrics.items():
                 if per_agent[k]:
                     e[split] = dict(per_agent[k])
@@ -392,6 +417,7 @@ class BatchTrainer:
             "learner": self.learner.state_dict(), "buffer": self.buffer.state_dict(),
             "noise": self.noise.state_dict(), "explore": self.explore.state_dict(),
             "replay": self.replay.state_dict(), "order": [g.get_state() for g in self.gens["order"]],
+            "episode_draw": [g.get_state() for g in self.gens["episode"]],
             "history": self.history, "best": self.best, "initial": self.reference["initial"],
         }
 
@@ -406,6 +432,10 @@ class BatchTrainer:
         if int(state["episodes_done"]) > self.cfg.episodes:
             raise ValueError(f"{self.state_path}: already {state['episodes_done']} episodes, more than "
                              f"episodes={self.cfg.episodes}; run with force=true to start over")
+        if "episode_draw" not in state and int(state["episodes_done"]) < self.cfg.episodes and any(self._draws()):
+            raise ValueError(f"{self.state_path}: saved before periods_per_episode existed, when every episode "
+                             "used all of a driver's training periods; continue it with "
+                             "model.periods_per_episode=0, or run with force=true to start over")
         self.episodes_done = int(state["episodes_done"])
         self.steps.copy_(state["steps"])
         self.learner.load_state_dict(state["learner"])
@@ -414,6 +444,8 @@ class BatchTrainer:
         self.explore.load_state_dict(state["explore"])
         self.replay.load_state_dict(state["replay"])
         for g, s in zip(self.gens["order"], state["order"]):
+            g.set_state(s)
+        for g, s in zip(self.gens["episode"], state.get("episode_draw", [])):
             g.set_state(s)
         self.history = [list(h) for h in state["history"]]
         self.best = {r: {key: t.clone() for key, t in b.items()} for r, b in state["best"].items()}
