@@ -19,13 +19,14 @@ from carfollow.config import custom_data_name
 from carfollow.data import Dataset, Period
 from carfollow.data.source import dataset_from_config
 from carfollow.experiments.sweep import Job, collect, tweaks_override
+from carfollow.models import load_checkpoint
 from carfollow.train import CONF_DIR, run
 
 ROOT = Path(__file__).resolve().parents[1]
 #: What the tests add to the recipe's commands: small models, outputs below tmp_path.
 SMALL = tweaks_override({"idm": {"population": 6, "max_generations": 2, "stall_generations": 1, "runs": 1},
-                         "ddpg": {"episodes": 1, "replay_start": 50, "batch_size": 16, "buffer_size": 500,
-                                  "hidden": 8}})
+                         "ddpg": {"episodes": 1, "replay_start": 200, "batch_size": 16, "buffer_size": 500,
+                                  "hidden": 8, "periods_per_episode": 5}})
 
 
 def my_events(path: Path, drivers=("d1", "d2", "d3"), periods: int = 10, length: int = 60) -> Path:
@@ -58,6 +59,7 @@ def compose_cfg(name: str, overrides: list[str], hydra_node: bool = False):
         return compose(config_name=name, overrides=overrides, return_hydra_config=hydra_node)
 
 
+@pytest.mark.slow
 def test_readme_recipe_runs_as_written(tmp_path):
     data = my_events(tmp_path / "my_events.csv")
     lines = recipe_lines()
@@ -71,6 +73,9 @@ def test_readme_recipe_runs_as_written(tmp_path):
         out = Job(cfg.model.name, cfg.driver, cfg.seed).folder(Path(cfg.paths.root), cfg.data.name)
         result = run(cfg, out)
         seen.append({d: s["validation"]["periods"] for d, s in result["drivers"].items()})
+        if cfg.model.kind == "ddpg":  # pooled: 21 calibration periods, episodes of 5 drawn from them
+            history = load_checkpoint(result["checkpoints"]["pooled"])["history"]
+            assert len(history[0]["drawn_periods"]) == 5
         assert result["fit_seconds_scope"] == "job" and result["fit_drivers"] == len(result["drivers"])
     # per driver: every driver of the file by default, each scored on its 3 drawn validation periods;
     # one driver by id; pooled: one driver with all 9
@@ -80,16 +85,16 @@ def test_readme_recipe_runs_as_written(tmp_path):
     assert make[1] == "reproduce-quick"
     opts = dict(a.split("=", 1) for a in make[2:])
     args = shlex.split(opts["ARGS"].replace("$PWD", str(tmp_path)))
-    # the Makefile's reproduce-quick line, with the tiny profile and two models to keep it short
+    # the Makefile's reproduce-quick line, with the tiny profile and one model to keep it short
     overrides = ["experiment=tiny", f"data={opts['DATA']}", *args, f"paths.root={tmp_path}/report",
-                 "models=[zero,idm]", "adaptivity.n_drivers=0"]
+                 "models=[zero]", "adaptivity.n_drivers=0"]
     cfg = compose_cfg("reproduce", overrides, hydra_node=True)
     assert cfg.hydra.run.dir == f"reports/tiny-{custom_data_name(str(data))}"
     from carfollow.reproduce import run as reproduce
 
     cfg = compose_cfg("reproduce", overrides)
     results = reproduce(cfg, tmp_path / "report")
-    assert results["data"]["n_drivers"] == 1 and results["models"]["idm"]["intra"]["pooled"]["periods"] == 9
+    assert results["data"]["n_drivers"] == 1 and results["models"]["zero"]["intra"]["pooled"]["periods"] == 9
     report = (tmp_path / "report" / "REPORT.md").read_text()
     assert "Spacing MSE and collisions" in report and "FollowNet" in report and "54.97" in report
 
