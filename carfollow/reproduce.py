@@ -190,6 +190,7 @@ def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[
         "calibration": {d: per_driver[d]["calibration"] for d in drivers if d in per_driver},
         "intra_mean": {},
         "checkpoints": entry["checkpoints"],
+        "diagnostics": entry.get("diagnostics", {}),
     }
     for metric in ("spacing_rmspe", "speed_rmspe"):
         mean, std = validation.intra_summary(per_driver, metric)

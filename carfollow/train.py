@@ -34,7 +34,7 @@ from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
 from .data.source import data_path, dataset_from_config
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
-from .models import FitTask, get_kind, load_policy
+from .models import FitTask, get_kind, load_checkpoint, load_policy
 from .runtime import prepare_process
 from .sim.scoring import score_policy
 
@@ -117,6 +117,16 @@ def seed_dirs(out_dir: Path, seeds: list[int]) -> dict[int, Path]:
     return {seeds[0]: out_dir} if len(seeds) == 1 else {s: out_dir / seed_folder(s) for s in seeds}
 
 
+def checkpoint_diagnostics(checkpoints: dict[str, Path]) -> dict[str, dict]:
+    """What each fitter flagged about its fit (e.g. IDM parameters pinned at a bound), per driver."""
+    out = {}
+    for driver, path in checkpoints.items():
+        diag = load_checkpoint(path).get("diagnostics")
+        if diag:
+            out[driver] = diag
+    return out
+
+
 def run(cfg: DictConfig, out_dir: Path) -> dict:
     """The job, callable without Hydra's launcher (tests compose a config and call this). With
     several ``seeds`` it returns ``{"seeds": [...], "per_seed": {"<s>": <a one-seed result>}}``."""
@@ -146,9 +156,12 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     folders = seed_dirs(out_dir, seeds)
     model_cfg = OmegaConf.to_object(model_node(cfg))
     kind = get_kind(model_cfg.kind)
-    log.info("fitting %s (%s) on %d driver(s) of %s: %d periods, %.0f min%s",
-             model_cfg.name, model_cfg.kind, len(drivers), ds.source, len(ds.select(drivers)),
-             ds.select(drivers).minutes, f", seeds {seeds}" if len(seeds) > 1 else "")
+    cal, val = (ds.select(drivers, split=s) for s in ("calibration", "validation"))
+    log.info("fitting %s (%s) on %d driver(s) of %s: %d calibration periods (%.0f min) to fit and select on; "
+             "%d validation periods (%.0f min) held out for scoring", model_cfg.name, model_cfg.kind,
+             len(drivers), ds.source, len(cal), cal.minutes, len(val), val.minutes)
+    if len(seeds) > 1:
+        log.info("... for each of the seeds %s", seeds)
     tasks = [FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=s, out_dir=folders[s],
                      log_dir=folders[s] / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress,
                      selection_holdout=float(cfg.selection_holdout)) for s in seeds]
@@ -171,11 +184,17 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
             "fit_seconds": fit_s / len(seeds),
             # with the invocations an interruption cut short (including work they lost)
             "fit_seconds_all": (clock.before + fit_s) / len(seeds), "invocations": clock.invocations,
+            # both times are the whole job's, all its drivers together (batched kinds fit them at once),
+            # shared out equally between the seeds of a job of several
+            "fit_seconds_scope": "job" if len(seeds) == 1 else f"job / {len(seeds)} seeds", "fit_drivers": len(drivers),
             "checkpoints": {d: str(p) for d, p in checkpoints.items()},
             "drivers": scores,
             "slurm_job_id": slurm_job_id(),  # the job that finished it (None when not run by SLURM)
             "fingerprint": fp,
         }
+        diagnostics = checkpoint_diagnostics(checkpoints)
+        if diagnostics:
+            results[s]["diagnostics"] = diagnostics
         for d, sc in scores.items():
             v = sc["validation"]
             if v:

@@ -149,20 +149,29 @@ def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
 def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
     """model -> {'kind', 'fit_seconds' (all jobs, all seeds), 'per_seed': {seed: {'drivers': {driver:
     {calibration, validation}}, 'checkpoints': {...}}}}, plus 'drivers' and 'checkpoints' of the
-    first seed (in job order)."""
+    first seed (in job order), 'fit_jobs' and 'fit_seconds_per_driver'.
+
+    ``fit_seconds`` is the model's job-seconds: the sum over its jobs of each job's own fit time,
+    every job counted once whatever the number of drivers (and seeds) it fits (a ``driver=all``
+    job's time covers all its drivers together); ``fit_seconds_per_driver`` divides it by the
+    drivers fitted."""
     out: dict[str, dict] = {}
     for job in jobs:
         path = job.folder(runs, data_name) / "metrics.json"
         if not path.exists():
             raise FileNotFoundError(f"{path}: the job {job} did not finish; see its log beside this path")
         for seed, m in per_seed_results(json.loads(path.read_text())).items():
-            entry = out.setdefault(job.model, {"kind": m["kind"], "fit_seconds": 0.0, "per_seed": {}})
-            one = entry["per_seed"].setdefault(seed, {"drivers": {}, "checkpoints": {}})
+            entry = out.setdefault(job.model, {"kind": m["kind"], "fit_seconds": 0.0, "fit_jobs": 0, "per_seed": {}})
+            one = entry["per_seed"].setdefault(seed, {"drivers": {}, "checkpoints": {}, "diagnostics": {}})
             one["drivers"].update(m["drivers"])
             one["checkpoints"].update(m["checkpoints"])
+            one["diagnostics"].update(m.get("diagnostics", {}))
             # over all the job's invocations where recorded (a job resumed after an interruption)
             entry["fit_seconds"] += m.get("fit_seconds_all", m["fit_seconds"])
+        entry["fit_jobs"] += 1
     for entry in out.values():
         first = entry["per_seed"][next(iter(entry["per_seed"]))]
         entry["drivers"], entry["checkpoints"] = first["drivers"], first["checkpoints"]
+        entry["diagnostics"] = first["diagnostics"]
+        entry["fit_seconds_per_driver"] = entry["fit_seconds"] / max(len(entry["drivers"]), 1)
     return out
