@@ -569,12 +569,14 @@ def test_pooled_episodes_draw_without_replacement_from_their_own_stream(pool, tm
     tr = trainer(pool, ["pool"], tmp_path, episodes=3, periods_per_episode=4)
     tr.run(resume=False)
     drawn = [e["drawn_periods"] for e in tr.history[0]]
-    assert all(len(d) == 4 and len(set(d)) == 4 and d == sorted(d) and set(d) <= set(range(9)) for d in drawn)
+    n = len(tr.agents[0].train)
+    assert n == 8  # 9 calibration periods less the one of the selection slice
+    assert all(len(d) == 4 and len(set(d)) == 4 and d == sorted(d) and set(d) <= set(range(n)) for d in drawn)
     assert len({tuple(d) for d in drawn}) > 1  # a fresh draw every episode
     assert [e["steps"] for e in tr.history[0]] == [4 * 29] * 3  # each 30-sample period: 29 steps
     # the draw is the episode generator's and no other stream's: the draws alone reproduce it
     g = torch.Generator().manual_seed(tr.gens["episode"][0].initial_seed())
-    assert drawn == [sorted(torch.randperm(9, generator=g)[:4].tolist()) for _ in range(3)]
+    assert drawn == [sorted(torch.randperm(n, generator=g)[:4].tolist()) for _ in range(3)]
     # ... and no other stream is shifted: a run that draws nothing starts from the same weights,
     # exploration and minibatch numbers
     fresh = trainer(pool, ["pool"], tmp_path / "fresh", episodes=1, periods_per_episode=4)
