@@ -214,9 +214,12 @@ def test_length_groups_cover_every_period_once_and_do_not_change_the_fitness():
     assert len(grouped.buckets) == 5 and len(single.buckets) == 1
     for a, b in zip(grouped(X), single(X)):
         np.testing.assert_allclose(a, b, rtol=1e-5)
-    # and both equal the package's metrics on one rollout of all periods
+    # and both equal the package's metrics on one rollout of all periods, up to the t = 0
+    # observations the GA's denominator keeps (its fitness unchanged since the metric left them out)
     roll = simulate(IDMPolicy(torch.as_tensor(X, dtype=torch.float32)), PeriodBatch.from_periods(periods), n_models=3)
-    np.testing.assert_allclose(single(X)[1], evaluate(roll)["spacing_rmspe"].numpy(), rtol=1e-5)
+    first = sum(float(p.spacing[0]) ** 2 for p in periods)
+    scale = np.sqrt(single.observed / (single.observed - first))
+    np.testing.assert_allclose(single(X)[1] * scale, evaluate(roll)["spacing_rmspe"].numpy(), rtol=1e-5)
 
 
 def test_stall_rule_is_matlabs_weighted_relative_change():

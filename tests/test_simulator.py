@@ -95,9 +95,9 @@ def test_batched_equals_period_by_period(history):
         n = len(p)
         torch.testing.assert_close(batched.spacing[0, i, :n], alone.spacing[0, 0])
         torch.testing.assert_close(batched.speed[0, i, :n], alone.speed[0, 0])
-    # Pooled metrics ignore padding: recompute from the unpadded per-period results.
-    sim = np.concatenate([batched.spacing[0, i, :len(p)].numpy() for i, p in enumerate(periods)])
-    obs = np.concatenate([p.spacing for p in periods])
+    # Pooled metrics ignore padding and t = 0: recompute from the unpadded per-period results.
+    sim = np.concatenate([batched.spacing[0, i, 1:len(p)].numpy() for i, p in enumerate(periods)])
+    obs = np.concatenate([p.spacing[1:] for p in periods])
     expected = np.sqrt(((sim - obs) ** 2).sum() / (obs ** 2).sum())
     assert float(evaluate(batched)["spacing_rmspe"][0]) == pytest.approx(expected, rel=1e-9)
 
@@ -136,11 +136,37 @@ def test_gradients_flow_through_the_simulation():
 
 
 def test_rmspe_is_pooled_not_averaged():
-    sim = torch.tensor([[[1.0, 1.0], [10.0, 0.0]]])
-    obs = torch.tensor([[[2.0, 2.0], [10.0, 10.0]]])
+    # t = 0 (first column) is left out: the rollout starts from the observation there
+    sim = torch.tensor([[[7.0, 1.0, 1.0], [3.0, 10.0, 0.0]]])
+    obs = torch.tensor([[[7.0, 2.0, 2.0], [5.0, 10.0, 10.0]]])
     mask = torch.ones_like(sim, dtype=torch.bool)
     # pooled: sqrt((1 + 1 + 0 + 100) / (4 + 4 + 100 + 100))
     assert float(pooled_rmspe(sim, obs, mask)) == pytest.approx(np.sqrt(102 / 208))
+    # per period: the second period's error alone, sqrt(100 / 200)
+    np.testing.assert_allclose(pooled_rmspe(sim, obs, mask, dims=(-1,)).numpy(),
+                               [[np.sqrt(2 / 8), np.sqrt(100 / 200)]], rtol=1e-6)
+
+
+def test_all_zero_observation_is_nan_with_a_warning_not_inf():
+    from carfollow.sim.metrics import UndefinedMetricWarning
+
+    # the second period stands still after t = 0; its t = 0 speed (3 m/s) does not count
+    sim = torch.tensor([[[5.0, 4.0, 4.0], [3.0, 0.5, 0.0]]])
+    obs = torch.tensor([[[5.0, 5.0, 5.0], [3.0, 0.0, 0.0]]])
+    mask = torch.ones_like(sim, dtype=torch.bool)
+    with pytest.warns(UndefinedMetricWarning, match="1 RMSPE value"):
+        per_period = pooled_rmspe(sim, obs, mask, dims=(-1,))
+    assert per_period[0, 0] == pytest.approx(np.sqrt(2 / 50)) and torch.isnan(per_period[0, 1])
+    # pooled with a moving period, the standing one's error counts in the numerator only
+    assert float(pooled_rmspe(sim, obs, mask)) == pytest.approx(np.sqrt(2.25 / 50))
+    # padding periods (lengths 0) are undefined too, but only real periods are warned about
+    roll_periods = [period(np.zeros(6), 0.0, 10.0, name="stand"), period(np.full(9, 8.0), 8.0, 12.0, name="move")]
+    stacked = PeriodBatch.stack([roll_periods, roll_periods[1:]], dtype=torch.float64)
+    roll = simulate(LinearPolicy(), stacked, n_models=2)
+    with pytest.warns(UndefinedMetricWarning, match="^1 speed RMSPE"):
+        m = evaluate(roll, per_period=True)
+    assert torch.isnan(m["speed_rmspe"][0, 0]) and torch.isfinite(m["speed_rmspe"][0, 1])
+    assert torch.isfinite(m["spacing_rmspe"][0]).all()
 
 
 @pytest.mark.parametrize("block", [1, 3, 64])
@@ -151,7 +177,7 @@ def test_squared_error_sum_is_the_pooled_rmspe_numerator(block):
     policy.models_innermost = True  # (time, period, model) storage, the fast order for the sums
     roll = simulate(policy, batch, n_models=4)
     num = squared_error_sum(roll.spacing, batch.spacing, batch.mask, block=block)
-    den = (batch.spacing ** 2 * batch.mask).sum()
+    den = (batch.spacing[:, 1:] ** 2 * batch.mask[:, 1:]).sum()  # the RMSPE leaves t = 0 out
     np.testing.assert_allclose(torch.sqrt(num / den).numpy(),
                                pooled_rmspe(roll.spacing, roll.observed.spacing, roll.mask).numpy(), rtol=1e-12)
     # any layout: a contiguous (M, P, T) copy gives the same sums

@@ -2,9 +2,22 @@
 
 RMSPE follows Eq. 5 and 6 of the paper: pooled over every observation of the evaluated set,
 ``sqrt(sum (x_sim - x_obs)^2 / sum x_obs^2)``, not the mean of per-period errors.
+
+Two rules the paper leaves open (docs/deviations.md):
+
+* **t = 0 is left out** of both sums of every RMSPE (and of the inter-driver group sums): the
+  simulation starts from the observed state, so the first sample's error is 0 by construction
+  and counting its observation would only dilute the error of short periods. The squared-error
+  sum the GA minimises (:func:`squared_error_sum`) is unchanged by this, its t = 0 term being 0.
+* **An all-zero observation makes the RMSPE undefined**: a period (or set) whose observed speeds
+  are all 0 after t = 0 has no denominator; its speed RMSPE is NaN (not ``inf`` or a huge value
+  from a clamped denominator), a :class:`UndefinedMetricWarning` says how many, and summaries
+  over drivers or periods count and leave them out (:mod:`carfollow.report.uncertainty`).
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 
@@ -13,12 +26,38 @@ from .simulator import Rollout
 METRICS = ("spacing_rmspe", "speed_rmspe", "spacing_mse", "speed_mse", "collision_rate", "collisions", "periods")
 
 
-def pooled_rmspe(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=(-2, -1)) -> torch.Tensor:
-    """Eq. 5/6: root of summed squared error over summed squared observation, on masked samples."""
-    m = mask.to(sim.dtype)
+class UndefinedMetricWarning(RuntimeWarning):
+    """An RMSPE whose observations are all zero (e.g. the speed of a period spent standing)."""
+
+
+def after_start(mask: torch.Tensor) -> torch.Tensor:
+    """``mask`` without its first time step (the last dimension): the samples an RMSPE scores."""
+    out = mask.clone()
+    out[..., 0] = False
+    return out
+
+
+def _ratio_root(num: torch.Tensor, den: torch.Tensor, what: str = "RMSPE",
+                real: torch.Tensor | None = None) -> torch.Tensor:
+    """``sqrt(num / den)``, NaN (with a warning) where ``den`` is 0: an undefined RMSPE.
+    ``real`` (broadcastable to ``den``) marks the entries worth a warning (not padding)."""
+    undefined = den <= 0
+    if bool((undefined if real is None else undefined & real).any()):
+        n = int((undefined if real is None else undefined & real).sum())
+        warnings.warn(f"{n} {what} value(s) undefined (all observations zero): NaN, "
+                      "left out of means", UndefinedMetricWarning, stacklevel=3)
+    return torch.sqrt(num / torch.where(undefined, torch.nan, den))
+
+
+def pooled_rmspe(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, dims=(-2, -1),
+                 what: str = "RMSPE", real: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 5/6: root of summed squared error over summed squared observation, on masked samples
+    after t = 0 (the time dimension is the last); NaN where every such observation is 0 (with a
+    warning naming ``what``, for the entries ``real`` marks, default all)."""
+    m = after_start(mask).to(sim.dtype)
     num = ((sim - obs) ** 2 * m).sum(dim=dims)
     den = (obs ** 2 * m).sum(dim=dims)
-    return torch.sqrt(num / den.clamp_min(torch.finfo(sim.dtype).tiny))
+    return _ratio_root(num, den, what, real)
 
 
 def squared_error_sum(sim: torch.Tensor, obs: torch.Tensor, mask: torch.Tensor, block: int = 8) -> torch.Tensor:
@@ -66,9 +105,10 @@ def evaluate(rollout: Rollout, per_period: bool = False) -> dict[str, torch.Tens
     dims = (-1,) if per_period else (-2, -1)
     real = obs.lengths > 0
     collisions = rollout.collided & real
+    warn = real if per_period else None  # padding periods are undefined too, and nobody's concern
     out = {
-        "spacing_rmspe": pooled_rmspe(rollout.spacing, obs.spacing, obs.mask, dims),
-        "speed_rmspe": pooled_rmspe(rollout.speed, obs.v_follower, obs.mask, dims),
+        "spacing_rmspe": pooled_rmspe(rollout.spacing, obs.spacing, obs.mask, dims, "spacing RMSPE", warn),
+        "speed_rmspe": pooled_rmspe(rollout.speed, obs.v_follower, obs.mask, dims, "speed RMSPE", warn),
         "spacing_mse": masked_mse(rollout.spacing, obs.spacing, obs.mask, dims),
         "speed_mse": masked_mse(rollout.speed, obs.v_follower, obs.mask, dims),
     }
@@ -100,18 +140,18 @@ def evaluate_groups(rollout: Rollout, groups: torch.Tensor, n_groups: int) -> di
     def per_group(x: torch.Tensor) -> torch.Tensor:  # (M, P) -> (M, G)
         return torch.zeros(M, n_groups, dtype=x.dtype).index_add_(1, groups, x)
 
-    sse_s = per_group(((rollout.spacing - obs.spacing) ** 2 * m).sum(-1))
-    sso_s = per_group((obs.spacing ** 2 * m).sum(-1))
-    sse_v = per_group(((rollout.speed - obs.v_follower) ** 2 * m).sum(-1))
-    sso_v = per_group((obs.v_follower ** 2 * m).sum(-1))
+    m0 = after_start(obs.mask).to(rollout.speed.dtype)  # RMSPE sums leave out t = 0 (module docstring)
+    sse_s = per_group(((rollout.spacing - obs.spacing) ** 2 * m0).sum(-1))
+    sso_s = per_group((obs.spacing ** 2 * m0).sum(-1))
+    sse_v = per_group(((rollout.speed - obs.v_follower) ** 2 * m0).sum(-1))
+    sso_v = per_group((obs.v_follower ** 2 * m0).sum(-1))
     n = per_group(m.sum(-1))
     real = (obs.lengths > 0)
     collisions = per_group((rollout.collided & real).to(m.dtype))
     periods = per_group(real.to(m.dtype))
-    tiny = torch.finfo(m.dtype).tiny
     return {
-        "spacing_rmspe": torch.sqrt(sse_s / sso_s.clamp_min(tiny)),
-        "speed_rmspe": torch.sqrt(sse_v / sso_v.clamp_min(tiny)),
+        "spacing_rmspe": _ratio_root(sse_s, sso_s, "spacing RMSPE"),
+        "speed_rmspe": _ratio_root(sse_v, sso_v, "speed RMSPE"),
         "spacing_mse": sse_s / n.clamp_min(1),
         "speed_mse": sse_v / n.clamp_min(1),
         "collisions": collisions.round().long(),
