@@ -12,6 +12,9 @@ records a hash of them and is redone when a model was re-fitted since):
 2. calibrate: Hydra multirun sweeps of ``carfollow.train`` over models x drivers (DDPG agents of
    all drivers batched in one job), with the chosen launcher;
 3. validate: intra-driver scores (from the jobs), inter-driver matrices, Table 4;
+   floors: the reference rows (zero acceleration; on synthetic data the generator's own law,
+   with and without its reaction delay); compare: per-driver (per-seed) values, bootstrap
+   intervals and the paired tests of DDPGvRT against every other model;
 4. adapt: three drivers' DDPGvRT models retrained on two other drivers and on themselves;
 5. report: figures/*.png, results.json and REPORT.md under ``reports/<profile>/``.
 """
@@ -35,6 +38,8 @@ from .config import register_configs
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
+from .experiments.comparison import comparison_stage
+from .experiments.floors import floors_stage
 from .ledger import Stages, interrupt_on_signals, write_atomic
 from .models.checkpoint import fingerprint
 from .runtime import prepare_process
@@ -142,20 +147,23 @@ def selection_rules(checkpoints: dict[str, str]) -> dict[str, dict]:
     """For each DDPG model-selection rule, the mean over drivers of the validation error of the
     episode it picks (read from the training history in each policy checkpoint)."""
     from .models import load_checkpoint
+    from .report.uncertainty import mean_ci
 
     per_rule: dict[str, list[dict]] = {}
     kept_rule = None
-    for path in checkpoints.values():
+    for driver, path in checkpoints.items():
         payload = load_checkpoint(path)
         history, sel = payload["history"], payload["selection"]
         kept_rule = sel["rule"]
         for rule, ep in sel["choices"].items():
             if ep and "validation" in history[ep - 1]:
-                per_rule.setdefault(rule, []).append({"episode": ep, **history[ep - 1]["validation"]})
+                per_rule.setdefault(rule, []).append({"driver": driver, "episode": ep, **history[ep - 1]["validation"]})
     out = {}
     for rule, rows in per_rule.items():
         out[rule] = {k: float(np.mean([r[k] for r in rows])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
         out[rule]["kept"] = rule == kept_rule
+        out[rule]["per_driver"] = {r["driver"]: {k: r[k] for k in ("spacing_rmspe", "speed_rmspe", "episode")} for r in rows}
+        out[rule]["ci"] = {k: mean_ci([r[k] for r in rows]) for k in ("spacing_rmspe", "speed_rmspe")}
     return out
 
 
@@ -201,6 +209,9 @@ def _run(cfg: DictConfig, out: Path) -> dict:
     styles = described["styles"]
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)
     models = stages.run("validate", validate_stage, ds, fitted, out, styles)
+    first_seed = int(cfg.seeds[0]) if "seeds" in cfg else int(cfg.seed)  # the bootstrap's and the oracle's noise seed
+    floors = stages.run("floors", floors_stage, ds, first_seed)
+    comparison = stages.run("compare", comparison_stage, ds, models, floors, first_seed, styles)
     adapt = None
     if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
         adapt = stages.run("adapt", adaptivity.run_adaptivity, ds, fitted[cfg.adaptivity.model],
@@ -211,7 +222,7 @@ def _run(cfg: DictConfig, out: Path) -> dict:
             "name": cfg.data.name, "source": ds.source, "n_drivers": described["n_drivers"],
             "n_periods": described["n_periods"], "minutes": described["minutes"]},
         "table1": described["table1"], "styles": styles, "ari": described.get("ari"),
-        "models": models, "adaptivity": adapt,
+        "models": models, "floors": floors, "comparison": comparison, "adaptivity": adapt,
         "config": OmegaConf.to_container(cfg, resolve=True), "versions": versions(),
     }
     stages.run("report", write_report, results, ds, out, cfg)

@@ -163,13 +163,20 @@ def draw_driver(rng: np.random.Generator, driver: str, style: str, spread: float
 class DriverBank:
     """The human driver model for L lanes at once (one parameter set per lane)."""
 
-    def __init__(self, params: list[DriverParams], rng: np.random.Generator, dt: float = DT):
+    def __init__(self, params: list[DriverParams], rng: np.random.Generator, dt: float = DT,
+                 reaction_delay: bool = True):
+        """``reaction_delay=False``: the same law acting on the current state (no ``tau_r`` delay,
+        no anticipation over it; the 0.3 s reflex latency stays), the memoryless-oracle floor of
+        the report (:mod:`data_synth.policy`). The generator always uses the delayed law."""
         self.dt = dt
         self.rng = rng
         self.L = len(params)
         for name in PARAM_NAMES:
             setattr(self, name, np.array([getattr(p, name) for p in params], dtype=float))
         self.delay = np.clip(np.round(self.tau_r / dt).astype(int), 1, None)
+        if not reaction_delay:
+            self.tau_r = np.zeros(self.L)
+            self.delay = np.zeros(self.L, dtype=int)
         self.reflex_delay = max(1, round(REFLEX_DELAY / dt))
         self.B = max(int(self.delay.max()), self.reflex_delay) + 2
         self.buf = None  # (B, 3, L) ring buffer of (gap, v, dv)

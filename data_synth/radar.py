@@ -34,7 +34,8 @@ of 2.5-5 s, an Ornstein-Uhlenbeck acceleration noise (sd 0.4 m/s^2, 6 s) and acc
 [-3, 2] m/s^2.
 The ego kinematics are the paper's Eq. 3: ``v(t+1) = v + a dt`` and
 ``S(t+1) = S + (dv(t) + dv(t+1)) / 2 dt``, so spacing is exactly the trapezoid integral of the
-relative speed while the target id stays the same.
+relative speed while the target id stays the same; the step is the package's
+:func:`carfollow.sim.simulator.kinematic_step` (no second copy of the kinematics).
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import torch
+
+from carfollow.sim.simulator import kinematic_step
 
 from .driver import DT, DriverBank, DriverParams
 
@@ -207,10 +211,11 @@ class _Lanes:
         a_l = np.clip((target - self.vl) / self.lag + np.where(stopped_wish, 0.0, self.eps_l), *tp.leader_acc)
         vl_new = np.maximum(self.vl + a_l * dt, 0.0)
         vl_new = np.where(stopped_wish & (target < 0.05), np.maximum(self.vl - 1.0 * dt, 0.0), vl_new)
-        # ego (Eq. 3)
-        v_new = np.maximum(self.v + a * dt, 0.0)
-        self.S = self.S + ((self.vl - self.v) + (vl_new - v_new)) * 0.5 * dt
-        self.v, self.vl = v_new, vl_new
+        # ego: the package's one Eq. 3 step (float64, the same operations as numpy's, so the same bits)
+        v_new, _, S_new = kinematic_step(*(torch.from_numpy(x) for x in (self.v, self.vl - self.v, self.S, vl_new,
+                                                                           np.asarray(a, dtype=float))), dt=dt)
+        self.S = S_new.numpy()
+        self.v, self.vl = v_new.numpy(), vl_new
 
         # lateral motion of the target
         self.lat_base += -self.lat_base * dt / tp.lat_tau + tp.lat_sd * np.sqrt(2 * dt / tp.lat_tau) * z[2]

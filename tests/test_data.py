@@ -121,7 +121,11 @@ def test_missing_split_is_drawn_per_driver(tmp_path):
     path = tmp_path / "nosplit.csv"
     frame.to_csv(path, index=False)
     ds = load_dataset(path)
-    assert {p.split for p in ds} <= {"calibration", "validation"}
+    # 70 % per driver, rounded: driver a (2 periods) 1 + 1, driver b (1 period) round(0.7) = 1 + 0
+    splits = {d: sorted(p.split for p in ds if p.driver == d) for d in ds.drivers}
+    assert splits == {"a": ["calibration", "validation"], "b": ["calibration"]}
+    # drawn from the fixed seed: the same split on every load
+    assert [(p.driver, p.period, p.split) for p in load_dataset(path)] == [(p.driver, p.period, p.split) for p in ds]
 
 
 def test_feet_read_as_metres_is_caught(tmp_path):

@@ -115,9 +115,19 @@ def test_describe_json(synth_dir, capsys, tmp_path):
     for row in result["table1"].values():
         assert TABLE_KEYS <= set(row)
         assert {"gap_min", "gap_max", "rel_speed_min", "acc_max", "time_gap_max"} <= set(row)
-    assert set(result["styles"]) == {"D01", "D02", "D03", "D04"}
-    assert set(result["styles"].values()) <= {"aggressive", "conservative"}
-    assert -1.0 <= result["ari"] <= 1.0  # drivers.csv sits next to the dataset
+    # the styles are k-means on this dataset's features, the ARI is against drivers.csv's true styles
+    from carfollow.data import load_dataset
+
+    styles = stats.kmeans_styles(load_dataset(synth_dir))
+    assert result["styles"] == styles and set(styles) == {"D01", "D02", "D03", "D04"}
+    truth = stats.true_styles(synth_dir)
+    assert result["ari"] == pytest.approx(stats.adjusted_rand(styles, truth))
+    # and that ARI is sklearn's on the labels, independent of their names
+    from sklearn.metrics import adjusted_rand_score
+
+    names = {"aggressive": 0, "conservative": 1}
+    flipped = [1 - names[styles[d]] for d in sorted(truth)]
+    assert result["ari"] == pytest.approx(adjusted_rand_score([truth[d] for d in sorted(truth)], flipped))
     assert fig.exists()
 
 

@@ -22,24 +22,47 @@ def label(model: str) -> str:
     return LABELS.get(model, model)
 
 
+def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float, float, float]:
+    """Mean and 95 % CI (from the comparison stage) of a model's errors; mean ± sd when absent."""
+    c = (results.get("comparison") or {}).get("ci", {}).get(model, {}).get(f"{level}_{metric}")
+    if c and c.get("mean") is not None:
+        return c["mean"], c["low"], c["high"]
+    d = results["models"].get(model, {}).get(f"{level}_mean", {}).get(metric, {})
+    m, sd = d.get("mean", np.nan), d.get("std", np.nan)
+    return m, max(m - sd, 0.0), m + sd
+
+
+FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero": ("grey", "-.")}
+
+
 def fig7_errors(results: dict, path: Path) -> Path:
-    """Mean and standard deviation over drivers of intra- and inter-driver validation errors."""
+    """Mean and 95 % bootstrap interval over drivers of intra- and inter-driver validation errors,
+    with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines."""
     models = list(results["models"])
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    with_ci = bool((results.get("comparison") or {}).get("ci"))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
     width = 0.38
     x = np.arange(len(models))
     for ax, metric, title in zip(axes, ("spacing_rmspe", "speed_rmspe"), ("(a) Spacing", "(b) Speed")):
         tops = []
-        for k, (level, color) in enumerate((("intra_mean", "#4c72b0"), ("inter_mean", "#dd8452"))):
-            means = np.array([results["models"][m].get(level, {}).get(metric, {}).get("mean", np.nan) for m in models])
-            stds = np.array([results["models"][m].get(level, {}).get(metric, {}).get("std", np.nan) for m in models])
+        for k, (level, color) in enumerate((("intra", "#4c72b0"), ("inter", "#dd8452"))):
+            vals = np.array([_interval(results, m, level, metric) for m in models], dtype=float)
+            means, low, high = vals[:, 0], vals[:, 1], vals[:, 2]
             pos = x + (k - 0.5) * width
-            ax.bar(pos, means, width, yerr=[np.minimum(stds, means), stds], capsize=3, color=color,
-                   label="intra-driver" if level == "intra_mean" else "inter-driver")
-            tops.append((pos, means, stds))
+            err = np.nan_to_num(np.vstack([means - low, high - means]), nan=0.0).clip(min=0.0)
+            ax.bar(pos, means, width, yerr=err, capsize=3, color=color, ecolor="black",
+                   label="intra-driver" if level == "intra" else "inter-driver")
+            tops.append((pos, means, np.where(np.isfinite(high), high, means)))
+        floor_tops = []
+        for f, r in (results.get("floors") or {}).items():
+            mean = _interval(results, f, "intra", metric)[0] if with_ci else r["intra_mean"][metric]["mean"]
+            if np.isfinite(mean) and mean <= 1.0:  # zero acceleration drifts far off the scale of the models
+                color, ls = FLOOR_STYLE.get(f, ("black", "--"))
+                ax.axhline(mean, color=color, ls=ls, lw=1.2, label=f"{r['label']} (intra) {mean:.3f}")
+                floor_tops.append(mean)
         # A diverged model (RMSPE >> 1) would flatten every other bar: cap the axis at the
         # sensible models' range and print the value of any bar that leaves it.
-        sane = np.concatenate([m + s for _, m, s in tops])
+        sane = np.concatenate([h for _, _, h in tops] + [np.array(floor_tops)])
         sane = sane[np.isfinite(sane) & (sane <= 1.0)]
         top = 1.15 * (sane.max() if len(sane) else 1.0)
         ax.set_ylim(0, top)
@@ -51,8 +74,9 @@ def fig7_errors(results: dict, path: Path) -> Path:
         ax.set_ylabel("RMSPE")
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend()
-    fig.suptitle("Validation errors: mean and standard deviation over drivers (Figure 7)")
+        ax.legend(fontsize=7)
+    what = "95 % bootstrap confidence interval" if with_ci else "standard deviation"
+    fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

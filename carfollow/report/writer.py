@@ -73,30 +73,96 @@ def table1_md(t1: dict) -> str:
     return "\n".join(lines)
 
 
+def _ci(c: dict | None, digits: int = 3) -> str:
+    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict."""
+    if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
+        return "–"
+    text = f"{_f(c['mean'], digits)} [{_f(c.get('low'), digits)}, {_f(c.get('high'), digits)}]"
+    return text + (f" ({c['undefined']} undef.)" if c.get("undefined") else "")
+
+
+def _interval_note(results: dict) -> str:
+    comp = results.get("comparison") or {}
+    seeds = comp.get("seeds") or ["0"]
+    unit = "validation periods (one pooled driver)" if comp.get("unit") == "period" else "drivers"
+    over = f"{len(seeds)} seeds averaged per driver, then " if len(seeds) > 1 and unit == "drivers" else ""
+    return (f"Mean [95 % bootstrap confidence interval] over {unit} ({over}BCa bootstrap, scipy.stats; "
+            f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}). Undefined values (NaN: a set whose observed "
+            "speeds are all zero) are counted and left out.")
+
+
 def headline_md(results: dict) -> str:
+    comp = results.get("comparison") or {}
+    ci = comp.get("ci") or {}
+    pooled = comp.get("unit") == "period"
     lines = ["| Model | intra spacing RMSPE | intra speed RMSPE | inter spacing RMSPE | inter speed RMSPE | "
              "collisions (intra) | fit time, job-seconds |", "|---|---|---|---|---|---|---|"]
+
+    def cell(name, r, level, metric):
+        got = ci.get(name, {}).get(f"{level}_{metric}")
+        if pooled and level == "intra":  # one driver: the pooled value, and the interval over periods beside it
+            per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
+            mean = r.get("intra_mean", {}).get(metric, {}).get("mean")
+            return _f(mean) + (f"; per period {_ci(per)}" if per else "")
+        if got:
+            return _ci(got)
+        d = r.get(f"{level}_mean", {}).get(metric)
+        return f"{_f(d.get('mean'))} ± {_f(d.get('std'))}" if d else "–"
+
     for m, r in results["models"].items():
-        im, xm = r.get("intra_mean", {}), r.get("inter_mean", {})
-
-        def cell(d, k):
-            return f"{_f(d.get(k, {}).get('mean'))} ± {_f(d.get(k, {}).get('std'))}" if d.get(k) else "–"
-
         c = r["collisions"]
-        lines.append(f"| {F.label(m)} | {cell(im, 'spacing_rmspe')} | {cell(im, 'speed_rmspe')} | "
-                     f"{cell(xm, 'spacing_rmspe')} | {cell(xm, 'speed_rmspe')} | "
+        lines.append(f"| {F.label(m)} | {cell(m, r, 'intra', 'spacing_rmspe')} | {cell(m, r, 'intra', 'speed_rmspe')} | "
+                     f"{cell(m, r, 'inter', 'spacing_rmspe')} | {cell(m, r, 'inter', 'speed_rmspe')} | "
                      f"{c['validation']}/{c['validation_periods']} | {r['fit_seconds']:.0f} |")
+    for f, r in (results.get("floors") or {}).items():
+        coll = sum(s["collisions"] for s in r.get("intra", {}).values())
+        n = sum(s["periods"] for s in r.get("intra", {}).values())
+        lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
+                     f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
+                     f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
     return "\n".join(lines)
 
 
-def table4_md(t4: dict | None) -> str:
+def paired_md(results: dict) -> str:
+    """DDPGvRT against every model (and the reference rows), Wilcoxon signed-rank, Holm-corrected."""
+    comp = results.get("comparison") or {}
+    rows = comp.get("paired") or []
+    if not rows:
+        return "_No paired comparison: needs DDPGvRT and at least one other model._"
+    unit = comp.get("unit", "driver")
+    names = {**{m: F.label(m) for m in results["models"]},
+             **{f: r["label"] for f, r in (results.get("floors") or {}).items()}}
+    lines = [f"DDPGvRT against each model, paired over {unit}s on the validation spacing RMSPE "
+             f"({'seeds averaged per driver; ' if unit == 'driver' else ''}Wilcoxon signed-rank, two-sided, "
+             "zero differences dropped; Holm's correction over the model rows; the reference rows are tested "
+             "alone, outside that family). Difference = DDPGvRT minus the other; verdict for DDPGvRT at 5 %.", "",
+             f"| Pair | {unit}s (non-zero) | median difference | Wilcoxon statistic | p | Holm-adjusted p | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pair = f"DDPGvRT vs {'_reference: ' + names.get(r['model'], r['model']) + '_' if r.get('floor') else names.get(r['model'], r['model'])}"
+        lines.append(f"| {pair} | {r['n']} ({r['nonzero']}) | {_f(r['median_difference'], 4)} | "
+                     f"{_f(r['statistic'], 1)} | {_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']} |")
+    small = [r for r in rows if 0 < r["nonzero"] < 6]
+    if small:
+        lines += ["", f"With {min(r['nonzero'] for r in small)} non-zero differences the smallest possible two-sided "
+                  f"p is {2 / 2 ** min(r['nonzero'] for r in small):.3f}: no pair can be separated at 5 % on so few "
+                  f"{unit}s."]
+    return "\n".join(lines)
+
+
+def table4_md(t4: dict | None, t4_ci: dict | None = None) -> str:
     if not t4:
         return "_Not available: needs at least two drivers of each style._"
-    lines = ["| Calibration \\ validation | aggressive (ours) | aggressive (paper) | conservative (ours) | "
-             "conservative (paper) |", "|---|---|---|---|---|"]
+    lines = ["Mean [95 % CI over calibration drivers of the row's style] of each calibration driver's error on "
+             "the other drivers of the column's style.", "",
+             "| Calibration \\ validation | aggressive | conservative |", "|---|---|---|"]
     for a in ("aggressive", "conservative"):
-        lines.append(f"| {a} | {_f(t4[a]['aggressive'], 4)} | {PAPER_TABLE4[a]['aggressive']:.4f} | "
-                     f"{_f(t4[a]['conservative'], 4)} | {PAPER_TABLE4[a]['conservative']:.4f} |")
+        cells = [_ci((t4_ci or {}).get(a, {}).get(b), 4) if t4_ci else _f(t4[a][b], 4)
+                 for b in ("aggressive", "conservative")]
+        lines.append(f"| {a} | {cells[0]} | {cells[1]} |")
+    paper = "; ".join(f"{a} -> {b} {PAPER_TABLE4[a][b]:.4f}" for a in PAPER_TABLE4 for b in PAPER_TABLE4[a])
+    lines += ["", f"_Aside, not a comparison (other drivers, other data): the paper's Table 4 on the Shanghai "
+              f"drivers reads {paper}._"]
     return "\n".join(lines)
 
 
@@ -105,59 +171,88 @@ def selection_md(results: dict) -> str:
     rows = []
     for m, r in results["models"].items():
         for rule, vals in (r.get("selection") or {}).items():
+            ci = vals.get("ci") or {}
             rows.append(f"| {F.label(m)} | {rule}{' (kept)' if vals.get('kept') else ''} | "
-                        f"{_f(vals.get('spacing_rmspe'))} | {_f(vals.get('speed_rmspe'))} | {_f(vals.get('episode'), 1)} |")
+                        f"{_ci(ci.get('spacing_rmspe')) if ci else _f(vals.get('spacing_rmspe'))} | "
+                        f"{_ci(ci.get('speed_rmspe')) if ci else _f(vals.get('speed_rmspe'))} | "
+                        f"{_f(vals.get('episode'), 1)} |")
     if not rows:
         return "_No DDPG selection data._"
     return "\n".join([
-        "Mean over drivers of the intra-driver validation error of the agent each rule keeps. `paper`: smallest "
+        "Mean [95 % bootstrap CI] over drivers of the intra-driver validation error of the agent each rule keeps. `paper`: smallest "
         "calibration + validation spacing RMSPE (the validation periods choose the model); `calibration`: "
         "smallest calibration spacing RMSPE (never looks at validation data); `last`: the final episode.", "",
         "| Model | selection rule | intra spacing RMSPE | intra speed RMSPE | mean episode kept |",
         "|---|---|---|---|---|", *rows])
 
 
+def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
+    rows = [r for r in rows if not r.get("floor")]
+    if not rows:
+        return None
+    groups = {v: [F.label(r["model"]) for r in rows if r["verdict"] == v]
+              for v in ("better", "not distinguishable", "worse")}
+    parts = []
+    if groups["better"]:
+        parts.append(f"lower than {', '.join(groups['better'])}'s")
+    if groups["not distinguishable"]:
+        parts.append(f"comparable to {', '.join(groups['not distinguishable'])}'s (the paired test cannot separate them)")
+    if groups["worse"]:
+        parts.append(f"higher than {', '.join(groups['worse'])}'s")
+    tag = ("**Supported**" if len(groups["better"]) == len(rows) else
+           "**Not supported**" if not groups["better"] else "**Partly supported**")
+    return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
+            f"(Wilcoxon signed-rank over {unit}s, Holm-corrected, 5 %).")
+
+
 def conclusions(results: dict) -> list[str]:
-    """Which of the paper's claims this run supports, stated from the numbers alone."""
+    """Which of the paper's claims this run supports, from the paired tests (not from comparing means)."""
     out = []
     models = results["models"]
+    comp = results.get("comparison") or {}
+    unit = comp.get("unit", "driver")
 
     def intra(m, k="spacing_rmspe"):
         return models[m]["intra_mean"][k]["mean"] if m in models else np.nan
 
     if "ddpg_vrt" in models:
-        for k, what in (("spacing_rmspe", "spacing"), ("speed_rmspe", "speed")):
-            best = min(models, key=lambda m: intra(m, k) if np.isfinite(intra(m, k)) else np.inf)
-            if best == "ddpg_vrt":
-                out.append(f"**Supported**: DDPGvRT has the lowest mean intra-driver {what} error "
-                           f"({_f(intra('ddpg_vrt', k))}).")
-            else:
-                out.append(f"**Not supported**: DDPGvRT is not the most accurate on {what} "
-                           f"({_f(intra('ddpg_vrt', k))}); {F.label(best)} is ({_f(intra(best, k))}).")
-        v = intra("ddpg_vrt")
-        out.append(f"The paper reports 18 % spacing and 5 % speed error for DDPGvRT; this run gives "
-                   f"{100 * v:.1f} % and {100 * intra('ddpg_vrt', 'speed_rmspe'):.1f} %.")
-    with_inter = [m for m in models if "inter_mean" in models[m]]
-    if with_inter:
-        higher = [m for m in with_inter if models[m]["inter_mean"]["spacing_rmspe"]["mean"] > intra(m)]
-        if len(higher) == len(with_inter):
-            out.append("**Supported**: inter-driver spacing errors exceed intra-driver errors for every model.")
+        for rows, what in ((comp.get("paired") or [], "spacing"), (comp.get("paired_speed") or [], "speed")):
+            line = _verdict_sentence(rows, what, unit)
+            if line:
+                out.append(line)
+        for r in (comp.get("paired") or []):
+            if r.get("floor") and r["model"] == "oracle":
+                out.append(f"Reference: the generator's own law scores {_ci(comp['ci'].get('oracle', {}).get('intra_spacing_rmspe'))} "
+                           f"and the memoryless one {_ci(comp['ci'].get('memoryless_oracle', {}).get('intra_spacing_rmspe'))} "
+                           "validation spacing RMSPE: no model can be expected below the first, and a model of the current "
+                           "state alone not below the second.")
+        out.append(f"_Aside, not a comparison (other drivers, other data): the paper reports 18 % spacing and 5 % speed "
+                   f"error for DDPGvRT on the Shanghai drivers; this run's means are {100 * intra('ddpg_vrt'):.1f} % and "
+                   f"{100 * intra('ddpg_vrt', 'speed_rmspe'):.1f} %._")
+    iv = comp.get("inter_vs_intra") or []
+    if iv:
+        higher = [r for r in iv if r["verdict"] == "better"]  # intra lower than inter
+        if len(higher) == len(iv):
+            out.append("**Supported**: inter-driver spacing errors exceed intra-driver errors for every model "
+                       "(paired over calibration drivers, Holm-corrected).")
         else:
-            lower = sorted(set(with_inter) - set(higher))
-            out.append("**Partly supported**: inter-driver spacing errors exceed intra-driver errors for "
-                       f"{len(higher)} of {len(with_inter)} models (not for {', '.join(F.label(m) for m in lower)}).")
-    t4 = models.get("ddpg_vrt", {}).get("table4")
-    if t4 and all(np.isfinite(t4[a][b]) for a in t4 for b in t4[a]):
-        same = t4["aggressive"]["aggressive"] < t4["aggressive"]["conservative"] and \
-            t4["conservative"]["conservative"] < t4["conservative"]["aggressive"]
-        out.append(("**Supported**" if same else "**Not supported**") +
-                   ": models generalise better to drivers of the calibration driver's own style (Table 4).")
-    for rt, base in (("ddpg_srt", "ddpg_s"), ("nna_rt", "nna")):
-        if rt in models and base in models:
-            worse = intra(rt) > intra(base)
-            out.append(("**Supported**" if worse else "**Not supported**") +
-                       f": {F.label(rt)} is less accurate on spacing than {F.label(base)} "
-                       f"({_f(intra(rt))} vs {_f(intra(base))}), the paper's reason for leaving it out of Table 3.")
+            rest = [F.label(r["model"]) for r in iv if r["verdict"] != "better"]
+            out.append(f"**{'Partly supported' if higher else 'Not supported'}**: inter-driver spacing errors exceed "
+                       f"intra-driver errors, by the paired test over calibration drivers, for {len(higher)} of {len(iv)} "
+                       f"models (not separable or reversed for {', '.join(rest)}).")
+    t4 = (comp.get("table4") or {}).get("test")
+    if t4:
+        tag = "**Supported**" if t4["verdict"] == "better" else "**Not supported**"
+        out.append(f"{tag}: models generalise better to drivers of the calibration driver's own style (Table 4; "
+                   f"own minus other style, paired over calibration drivers: median {_f(t4['median_difference'], 4)}, "
+                   f"p {_f(t4['p'], 3)}, {t4['verdict']}).")
+    for key, row in (comp.get("variants") or {}).items():
+        rt, base = key.split("_vs_")
+        tag = "**Supported**" if row["verdict"] == "worse" else "**Not supported**"
+        how = {"worse": "less accurate", "better": "more accurate", "not distinguishable": "comparable"}[row["verdict"]]
+        out.append(f"{tag}: {F.label(rt)} is less accurate on spacing than {F.label(base)}, the paper's reason for "
+                   f"leaving it out of Table 3 (this run: {how}, median difference {_f(row['median_difference'], 4)}, "
+                   f"p {_f(row['p'], 3)}).")
     adapt = results.get("adaptivity")
     if adapt and adapt.get("runs"):
         others = [r for r in adapt["runs"] if r["source"] != r["target"]]
@@ -189,9 +284,15 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         "## Headline: validation errors (Figure 7)",
         "",
         "Intra-driver: each driver's model on its own held-out periods; inter-driver: on all periods of every "
-        "other driver. Mean ± standard deviation over drivers.",
+        "other driver. " + _interval_note(results) + " Reference rows: zero acceleration, and on synthetic data "
+        "the generator's own law with each driver's true parameters and noise (oracle) and the same law without "
+        "its reaction delay (memoryless oracle), rolled out by the same simulator.",
         "",
         headline_md(results),
+        "",
+        "## Paired comparison with DDPGvRT",
+        "",
+        paired_md(results),
         "",
     ]
     if "fig7" in figs:
@@ -224,7 +325,8 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         if k in figs:
             lines += [f"![{k}]({figs[k]})", ""]
     lines += ["## Table 4: DDPGvRT inter-driver spacing error by driving style", "",
-              table4_md(results["models"].get("ddpg_vrt", {}).get("table4")), ""]
+              table4_md(results["models"].get("ddpg_vrt", {}).get("table4"),
+                        (results.get("comparison") or {}).get("table4")), ""]
     lines += ["## Adaptivity (section 6.3, Figure 10)", ""]
     if "fig10" in figs:
         lines += [f"![Figure 10]({figs['fig10']})", ""]
