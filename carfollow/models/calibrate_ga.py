@@ -75,7 +75,10 @@ class SpacingObjective:
     longest period) and in chunks of parameter sets (:attr:`IDMConfig.step_elements`); Eq. 5's
     squared-error sum (:func:`carfollow.sim.metrics.squared_error_sum`) is accumulated over the
     groups and divided by the summed squared observations of all calibration samples, so the
-    RMSPE is pooled over every calibration sample at once, as :func:`pooled_rmspe` defines it.
+    RMSPE is pooled over every calibration sample at once, as :func:`pooled_rmspe` defines it,
+    except that this denominator keeps the t = 0 samples the metric leaves out (kept so that the
+    GA's fitness, and so every calibrated IDM, stayed bit for bit what it was when the metric
+    changed; a constant factor per driver, docs/deviations.md "Metrics").
     """
 
     def __init__(self, periods: Sequence[Period], cfg: IDMConfig):
