@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -11,15 +12,17 @@ from omegaconf import OmegaConf
 
 from carfollow.data.source import dataset_from_config
 from carfollow.experiments.adaptivity import run_adaptivity
-from carfollow.models import load_checkpoint
+from carfollow.models import load_checkpoint, load_policy
 from carfollow.reproduce import run as reproduce
+from carfollow.sim.scoring import score_policy
 from carfollow.train import CONF_DIR
 
 from .test_train_config import tiny_dataset
 
 pytestmark = pytest.mark.slow
 
-RESULT_KEYS = {"profile", "data", "table1", "styles", "models", "adaptivity", "timings", "versions", "config"}
+RESULT_KEYS = {"profile", "data", "table1", "styles", "models", "adaptivity", "timings", "versions", "config",
+               "floors", "comparison"}
 
 
 def test_miniature_pipeline_every_stage(tmp_path):
@@ -31,10 +34,27 @@ def test_miniature_pipeline_every_stage(tmp_path):
     assert set(saved["models"]) == set(cfg.models)
     drivers = saved["styles"].keys()
     assert len(drivers) == 4
+    ds = dataset_from_config(cfg.data)
+    comp = saved["comparison"]
     for model, r in saved["models"].items():
         assert set(r["intra"]) == set(drivers), model
         assert len(r["inter"]["spacing_rmspe"]) == 4 and len(r["inter"]["spacing_rmspe"][0]) == 4
-        assert r["intra_mean"]["spacing_rmspe"]["mean"] > 0
+        per_driver = [r["intra"][d]["spacing_rmspe"] for d in drivers]
+        assert r["intra_mean"]["spacing_rmspe"]["mean"] == pytest.approx(float(np.mean(per_driver)))
+        # the headline's interval is over these per-driver values (one seed: no averaging)
+        ci = comp["ci"][model]["intra_spacing_rmspe"]
+        assert ci["mean"] == pytest.approx(float(np.mean(per_driver))) and ci["n"] == 4
+        assert ci["low"] <= ci["mean"] <= ci["high"]
+        assert comp["per_unit"][model]["intra_spacing_rmspe"] == pytest.approx(dict(zip(drivers, per_driver)))
+    # a validation score is the checkpoint re-scored on that driver's validation periods
+    d0 = sorted(drivers)[0]
+    rescored = score_policy(load_policy(saved["models"]["idm"]["checkpoints"][d0]), ds.select(d0, split="validation"))
+    assert saved["models"]["idm"]["intra"][d0]["spacing_rmspe"] == pytest.approx(rescored["spacing_rmspe"], rel=1e-6)
+    # floors on synthetic data, and DDPGvRT paired with every other model and each floor
+    assert set(saved["floors"]) == {"zero", "oracle", "memoryless_oracle"}
+    rows = {row["model"]: row for row in comp["paired"]}
+    assert set(rows) == (set(cfg.models) - {"ddpg_vrt"}) | set(saved["floors"])
+    assert all(row["n"] == 4 and row["verdict"] == "not distinguishable" for row in rows.values())  # 4 drivers: p >= 0.125
     assert set(saved["models"]["ddpg_vrt"]["table4"]) == {"aggressive", "conservative"}
     assert {"paper", "calibration", "last"} <= set(saved["models"]["ddpg_v"]["selection"])
     runs = saved["adaptivity"]["runs"]
@@ -50,7 +70,7 @@ def test_miniature_pipeline_every_stage(tmp_path):
             assert split[key] == pytest.approx(batched[key], rel=1e-4), key
     report = (tmp_path / "REPORT.md").read_text()
     for needle in ("Table 1", "Table 4", "Figure 7", "Figure 9", "Figure 10", "What this run supports",
-                   "Wall time per stage"):
+                   "Wall time per stage", "Paired comparison with DDPGvRT", "Oracle (true law)", "Memoryless oracle"):
         assert needle in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig3_speed_gap.png", "fig6_training_curves.png", "fig7_validation_errors.png",

@@ -40,7 +40,7 @@ def fig7_errors(results: dict, path: Path) -> Path:
     with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines."""
     models = list(results["models"])
     with_ci = bool((results.get("comparison") or {}).get("ci"))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
     width = 0.38
     x = np.arange(len(models))
     for ax, metric, title in zip(axes, ("spacing_rmspe", "speed_rmspe"), ("(a) Spacing", "(b) Speed")):
@@ -74,7 +74,7 @@ def fig7_errors(results: dict, path: Path) -> Path:
         ax.set_ylabel("RMSPE")
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=3, frameon=False)
     what = "95 % bootstrap confidence interval" if with_ci else "standard deviation"
     fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)")
     fig.tight_layout()

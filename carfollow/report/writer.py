@@ -194,11 +194,12 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
               for v in ("better", "not distinguishable", "worse")}
     parts = []
     if groups["better"]:
-        parts.append(f"lower than {', '.join(groups['better'])}'s")
+        parts.append(f"lower than that of {', '.join(groups['better'])}")
     if groups["not distinguishable"]:
-        parts.append(f"comparable to {', '.join(groups['not distinguishable'])}'s (the paired test cannot separate them)")
+        parts.append(f"comparable to that of {', '.join(groups['not distinguishable'])} (the paired test cannot "
+                     "separate them)")
     if groups["worse"]:
-        parts.append(f"higher than {', '.join(groups['worse'])}'s")
+        parts.append(f"higher than that of {', '.join(groups['worse'])}")
     tag = ("**Supported**" if len(groups["better"]) == len(rows) else
            "**Not supported**" if not groups["better"] else "**Partly supported**")
     return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
