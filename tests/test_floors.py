@@ -65,9 +65,9 @@ def test_oracle_beats_the_memoryless_oracle_and_zero_acceleration(synth):
 
     oracle, memoryless = score(), score(reaction_delay=False)
     rows = floors_stage(synth, seed=0)
-    zero = rows["zero"]["intra_mean"]["spacing_rmspe"]["mean"]
+    zero = rows["zero_acceleration"]["intra_mean"]["spacing_rmspe"]["mean"]
     assert oracle < memoryless < zero, (oracle, memoryless, zero)
-    assert set(rows) == {"zero", "oracle", "memoryless_oracle"}
+    assert set(rows) == {"zero_acceleration", "oracle", "memoryless_oracle"}
     for row in rows.values():
         assert set(row["intra"]) == set(synth.drivers)
         inter = np.asarray(row["inter"]["spacing_rmspe"])
@@ -76,7 +76,7 @@ def test_oracle_beats_the_memoryless_oracle_and_zero_acceleration(synth):
     seed0 = score_stacked(DriverLawPolicy(laws, 0), val)
     assert [rows["oracle"]["intra"][d]["spacing_rmspe"] for d in synth.drivers] == \
         pytest.approx([s["spacing_rmspe"] for s in seed0])
-    zero_inter = np.asarray(rows["zero"]["inter"]["spacing_rmspe"])
+    zero_inter = np.asarray(rows["zero_acceleration"]["inter"]["spacing_rmspe"])
     assert (zero_inter == zero_inter[0]).all()
 
 
@@ -88,6 +88,6 @@ def test_real_data_get_only_the_zero_row(tmp_path):
     ds = Dataset([consistent_period("a", "p0"), consistent_period("a", "p1", split="validation", seed=1)])
     path = ds.save(tmp_path / "real.parquet")
     rows = floors_stage(load_dataset(path))
-    assert set(rows) == {"zero"}
-    assert set(rows["zero"]["per_period"]) == {"p1"}  # one driver: per-period values for the paired test
-    assert rows["zero"]["per_period"]["p1"] == pytest.approx(rows["zero"]["intra"]["a"]["spacing_rmspe"])
+    assert set(rows) == {"zero_acceleration"}
+    assert set(rows["zero_acceleration"]["per_period"]) == {"p1"}  # one driver: per-period values for the paired test
+    assert rows["zero_acceleration"]["per_period"]["p1"] == pytest.approx(rows["zero_acceleration"]["intra"]["a"]["spacing_rmspe"])

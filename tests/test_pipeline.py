@@ -51,7 +51,7 @@ def test_miniature_pipeline_every_stage(tmp_path):
     rescored = score_policy(load_policy(saved["models"]["idm"]["checkpoints"][d0]), ds.select(d0, split="validation"))
     assert saved["models"]["idm"]["intra"][d0]["spacing_rmspe"] == pytest.approx(rescored["spacing_rmspe"], rel=1e-6)
     # floors on synthetic data, and DDPGvRT paired with every other model and each floor
-    assert set(saved["floors"]) == {"zero", "oracle", "memoryless_oracle"}
+    assert set(saved["floors"]) == {"zero_acceleration", "oracle", "memoryless_oracle"}
     rows = {row["model"]: row for row in comp["paired"]}
     assert set(rows) == (set(cfg.models) - {"ddpg_vrt"}) | set(saved["floors"])
     assert all(row["n"] == 4 and row["verdict"] == "not distinguishable" for row in rows.values())  # 4 drivers: p >= 0.125

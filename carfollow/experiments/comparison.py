@@ -111,6 +111,9 @@ def table4_ci(seeds: dict[str, dict], styles: dict[str, str], seed: int = 0) -> 
 def comparison_stage(ds: Dataset, models: dict[str, dict], floors: dict[str, dict] | None,
                      seed: int = 0, styles: dict[str, str] | None = None) -> dict:
     floors = floors or {}
+    clash = set(floors) & set(models)
+    if clash:
+        raise ValueError(f"model name(s) {sorted(clash)} are reserved for the report's reference rows")
     pooled = len(ds.drivers) == 1
     unit = "period" if pooled else "driver"
     per_seed_unit: dict[str, dict[str, dict[str, list[float]]]] = {}

@@ -1,6 +1,6 @@
 """Reference rows for every table: what the data let any model reach, and what doing nothing scores.
 
-* ``zero``: zero acceleration (:mod:`carfollow.models.zero`), on any data;
+* ``zero_acceleration``: zero acceleration (:mod:`carfollow.models.zero`), on any data;
 * ``oracle`` (synthetic data only): each driver's own generating law, true parameters and noise
   (:class:`data_synth.policy.DriverLawPolicy`), rolled out by the one simulator on the leader
   replayed from data;
@@ -8,7 +8,7 @@
 
 Each row has the same shape as a model's entry in results.json: ``intra`` (per driver, the
 validation metrics), ``inter`` (a driver's law on every period of every driver, both splits, as
-:func:`carfollow.experiments.validation.inter_driver`; for ``zero`` every row is the same) and,
+:func:`carfollow.experiments.validation.inter_driver`; for ``zero_acceleration`` every row is the same) and,
 with one pooled driver, ``per_period`` (each validation period's spacing RMSPE, the paired unit).
 The oracle's noise is one seeded draw (``seed``); its score is itself random.
 """
@@ -28,7 +28,7 @@ from ..sim.simulator import simulate
 
 log = logging.getLogger(__name__)
 
-LABELS = {"oracle": "Oracle (true law)", "memoryless_oracle": "Memoryless oracle", "zero": "Zero acc."}
+LABELS = {"oracle": "Oracle (true law)", "memoryless_oracle": "Memoryless oracle", "zero_acceleration": "Zero acc."}
 
 
 def _rows(policy_for, drivers: list[str], ds: Dataset, n_models: int) -> dict:
@@ -58,7 +58,7 @@ def _rows(policy_for, drivers: list[str], ds: Dataset, n_models: int) -> dict:
 def floors_stage(ds: Dataset, seed: int = 0) -> dict[str, dict]:
     """The reference rows present for these data (``oracle`` rows need the generator's drivers.csv)."""
     drivers = ds.drivers
-    out = {"zero": {"label": LABELS["zero"], **_rows(lambda m: ZeroPolicy(), drivers, ds, 1)}}
+    out = {"zero_acceleration": {"label": LABELS["zero_acceleration"], **_rows(lambda m: ZeroPolicy(), drivers, ds, 1)}}
     params = None
     if ds.source:
         from data_synth.policy import read_drivers

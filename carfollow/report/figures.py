@@ -32,7 +32,7 @@ def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float
     return m, max(m - sd, 0.0), m + sd
 
 
-FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero": ("grey", "-.")}
+FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero_acceleration": ("grey", "-.")}
 
 
 def fig7_errors(results: dict, path: Path) -> Path:

@@ -1,0 +1,86 @@
+"""The comparison stage: per-driver values over seeds, intervals, paired tests, and the pooled
+(one-driver) case paired over validation periods (carfollow/experiments/comparison.py)."""
+
+import numpy as np
+import pytest
+import torch
+
+from carfollow.data import Dataset
+from carfollow.experiments.comparison import comparison_stage, per_seed
+from carfollow.experiments.floors import floors_stage
+from carfollow.models.checkpoint import save_checkpoint
+from carfollow.report import uncertainty as U
+from carfollow.report.writer import conclusions, headline_md, paired_md
+
+from .test_data import consistent_period
+
+DRIVERS = [f"D{i}" for i in range(8)]
+
+
+def _intra(values):
+    return {d: {"spacing_rmspe": v, "speed_rmspe": v / 3, "collisions": 0, "periods": 3} for d, v in zip(DRIVERS, values)}
+
+
+def _model(seeds_values):
+    first = seeds_values[0]
+    return {"kind": "x", "fit_seconds": 1.0, "intra": _intra(first), "checkpoints": {}, "collisions":
+            {"validation": 0, "validation_periods": 24},
+            "intra_mean": {k: {"mean": float(np.mean(first)) / (3 if k == "speed_rmspe" else 1), "std": 0.0}
+                           for k in ("spacing_rmspe", "speed_rmspe")},
+            "per_seed": {str(s): {"intra": _intra(v), "checkpoints": {}} for s, v in enumerate(seeds_values)}}
+
+
+def test_seeds_are_averaged_per_driver_before_the_bootstrap_and_the_test():
+    rng = np.random.default_rng(0)
+    base = 0.1 + 0.05 * rng.random(8)
+    models = {"ddpg_vrt": _model([base, base + 0.02]),               # driver mean: base + 0.01
+              "idm": _model([base + 0.05, base + 0.03]),              # driver mean: base + 0.04, always higher
+              # driver mean: DDPGvRT's -/+ 0.001 ... 0.008, signs alternating: signed-rank sum 4
+              "rnn": _model([base + 0.01 + 0.001 * (-1) ** np.arange(8) * np.arange(1, 9)] * 2)}
+    ds = Dataset([consistent_period(d, f"{d}-v", split="validation", seed=i) for i, d in enumerate(DRIVERS)])
+    out = comparison_stage(ds, models, None, seed=0)
+    assert out["seeds"] == ["0", "1"] and out["unit"] == "driver"
+    np.testing.assert_allclose(list(out["per_unit"]["ddpg_vrt"]["intra_spacing_rmspe"].values()), base + 0.01)
+    assert out["per_seed_unit"]["idm"]["intra_spacing_rmspe"]["D3"] == pytest.approx([base[3] + 0.05, base[3] + 0.03])
+    ci = out["ci"]["ddpg_vrt"]["intra_spacing_rmspe"]
+    assert ci == U.mean_ci(list(out["per_unit"]["ddpg_vrt"]["intra_spacing_rmspe"].values()), seed=0)
+    assert ci["mean"] == pytest.approx(np.mean(base) + 0.01) and ci["low"] < ci["mean"] < ci["high"]
+    rows = {r["model"]: r for r in out["paired"]}
+    assert rows["idm"]["median_difference"] == pytest.approx(-0.03)
+    assert rows["idm"]["p"] == pytest.approx(2 / 2 ** 8)  # every driver lower: exact two-sided p
+    assert rows["idm"]["p_holm"] == pytest.approx(2 * 2 / 2 ** 8) and rows["idm"]["verdict"] == "better"
+    assert rows["rnn"]["verdict"] == "not distinguishable" and rows["rnn"]["signed_rank_sum"] == pytest.approx(4.0)
+    assert rows["rnn"]["statistic"] == pytest.approx(16.0)  # min(R+, R-) = min(20, 16)
+    lines = conclusions({"models": models, "comparison": out})
+    assert lines[0].startswith("**Partly supported**") and "lower than that of IDM" in lines[0]
+    assert "comparable to that of RNN" in lines[0]
+    results = {"models": models, "comparison": out, "floors": {}}
+    assert "| DDPGvRT vs IDM | 8 (8) | -0.0300 |" in paired_md(results)
+    assert f"{ci['mean']:.3f} [{ci['low']:.3f}, {ci['high']:.3f}]" in headline_md(results)
+
+
+def test_a_run_without_per_seed_is_its_one_seed():
+    res = {"intra": {"a": {"spacing_rmspe": 0.1}}, "checkpoints": {"a": "x.pt"}, "inter": None}
+    assert per_seed(res) == {"0": {"intra": res["intra"], "checkpoints": res["checkpoints"], "inter": None}}
+
+
+def test_one_pooled_driver_is_paired_over_validation_periods(tmp_path):
+    periods = [consistent_period("pooled", f"p{i}", split="validation" if i >= 2 else "calibration", seed=i)
+               for i in range(9)]
+    ds = Dataset(periods)
+    idm = {"params": torch.tensor([18.0, 1.4, 1.3, 1.8, 4.0, 2.5]), "min_spacing": 0.1, "max_deceleration": 9.0}
+    paths = {"ddpg_vrt": save_checkpoint(tmp_path / "a.pt", "idm", idm),
+             "zero": save_checkpoint(tmp_path / "z.pt", "zero", {})}
+    models = {m: {"intra": {"pooled": {"spacing_rmspe": 0.1, "speed_rmspe": 0.1}}, "checkpoints": {"pooled": str(p)}}
+              for m, p in paths.items()}
+    floors = floors_stage(ds)
+    out = comparison_stage(ds, models, floors, seed=0)
+    assert out["unit"] == "period" and out["paired_metric"] == "period_spacing_rmspe"
+    per = out["per_unit"]
+    assert set(per["ddpg_vrt"]["period_spacing_rmspe"]) == {f"p{i}" for i in range(2, 9)}
+    # the zero model's per-period values are the zero floor's (same policy, same periods)
+    assert per["zero"]["period_spacing_rmspe"] == pytest.approx(floors["zero_acceleration"]["per_period"])
+    rows = {(r["model"], bool(r.get("floor"))): r for r in out["paired"]}
+    assert rows[("zero", False)]["n"] == 7 and np.isfinite(rows[("zero", False)]["p"])
+    assert rows[("zero_acceleration", True)]["statistic"] == rows[("zero", False)]["statistic"]
+    assert out["ci"]["ddpg_vrt"]["period_spacing_rmspe"]["n"] == 7
