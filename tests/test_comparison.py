@@ -84,3 +84,13 @@ def test_one_pooled_driver_is_paired_over_validation_periods(tmp_path):
     assert rows[("zero", False)]["n"] == 7 and np.isfinite(rows[("zero", False)]["p"])
     assert rows[("zero_acceleration", True)]["statistic"] == rows[("zero", False)]["statistic"]
     assert out["ci"]["ddpg_vrt"]["period_spacing_rmspe"]["n"] == 7
+
+
+def test_summaries_leave_undefined_values_out():
+    from carfollow.experiments.validation import inter_summary, intra_summary
+
+    per_driver = {"a": {"validation": {"speed_rmspe": 0.1}}, "b": {"validation": {"speed_rmspe": float("nan")}},
+                  "c": {"validation": {"speed_rmspe": 0.3}}}
+    assert intra_summary(per_driver, "speed_rmspe") == (pytest.approx(0.2), pytest.approx(0.1))
+    m = np.array([[0.0, 0.2, np.nan], [0.4, 0.0, 0.6], [0.8, 1.0, 0.0]])
+    assert inter_summary(m)[0] == pytest.approx(0.6)

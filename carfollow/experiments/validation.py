@@ -61,8 +61,10 @@ def table4(matrix: np.ndarray, drivers: list[str], styles: dict[str, str]) -> di
 
 
 def intra_summary(per_driver: dict[str, dict], metric: str) -> tuple[float, float]:
-    """Mean and standard deviation over drivers of a validation metric (Figure 7's bars)."""
-    vals = np.array([s["validation"][metric] for s in per_driver.values() if s.get("validation")])
+    """Mean and standard deviation over drivers of a validation metric; undefined (NaN) values,
+    e.g. the speed RMSPE of a driver who never moves, are left out (carfollow/sim/metrics.py)."""
+    vals = np.array([s["validation"][metric] for s in per_driver.values() if s.get("validation")], dtype=float)
+    vals = vals[np.isfinite(vals)]
     if len(vals) == 0:
         return float("nan"), float("nan")
     return float(vals.mean()), float(vals.std(ddof=0))
@@ -73,6 +75,9 @@ def inter_summary(matrix: np.ndarray) -> tuple[float, float]:
     if D < 2:
         return float("nan"), float("nan")
     vals = matrix[~np.eye(D, dtype=bool)]
+    vals = vals[np.isfinite(vals)]
+    if len(vals) == 0:
+        return float("nan"), float("nan")
     return float(vals.mean()), float(vals.std(ddof=0))
 
 
