@@ -14,6 +14,9 @@ when they changed, see :mod:`carfollow.fingerprint`):
 2. calibrate: Hydra multirun sweeps of ``carfollow.train`` over models x drivers (DDPG agents of
    all drivers batched in one job), with the chosen launcher;
 3. validate: intra-driver scores (from the jobs), inter-driver matrices, Table 4;
+   floors: the reference rows (zero acceleration; on synthetic data the generator's own law,
+   with and without its reaction delay); compare: per-driver (per-seed) values, bootstrap
+   intervals and the paired tests of DDPGvRT against every other model;
 4. adapt: three drivers' DDPGvRT models retrained on two other drivers and on themselves;
 5. report: figures/*.png, results.json and REPORT.md under ``reports/<profile>/``.
 """
@@ -38,6 +41,8 @@ from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
 from .experiments import adaptivity, sweep, validation
+from .experiments.comparison import comparison_stage
+from .experiments.floors import floors_stage
 from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_atomic
 from .models import get_kind
 from .models.checkpoint import fingerprint
@@ -220,6 +225,7 @@ def selection_rules(checkpoints: dict[str, str]) -> dict[str, dict]:
     (``drivers``: {driver: {episode, spacing_rmspe, speed_rmspe}}) and its mean over drivers (read
     from the training history in each policy checkpoint: every rule is tracked in the same run)."""
     from .models import load_checkpoint
+    from .report.uncertainty import mean_ci
 
     per_rule: dict[str, dict[str, dict]] = {}
     kept_rule = None
@@ -237,6 +243,7 @@ def selection_rules(checkpoints: dict[str, str]) -> dict[str, dict]:
         out[rule] = {k: float(np.mean([r[k] for r in rows.values()])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
         out[rule]["kept"] = rule == kept_rule
         out[rule]["drivers"] = rows
+        out[rule]["ci"] = {k: mean_ci([r[k] for r in rows.values()]) for k in ("spacing_rmspe", "speed_rmspe")}
     return out
 
 
@@ -313,6 +320,9 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
     styles = described["styles"]
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)
     models = stages.run("validate", validate_stage, ds, fitted, out, styles)
+    first_seed = int(cfg.seeds[0]) if "seeds" in cfg else int(cfg.seed)  # the bootstrap's and the oracle's noise seed
+    floors = stages.run("floors", floors_stage, ds, first_seed)
+    comparison = stages.run("compare", comparison_stage, ds, models, floors, first_seed, styles)
     adapt = None
     if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
         # on the first seed's agents (fitted[...]["checkpoints"]), drawn and retrained with it
@@ -325,7 +335,7 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
             "n_periods": described["n_periods"], "minutes": described["minutes"]},
         "table1": described["table1"], "styles": styles, "ari": described.get("ari"),
         "seeds": [int(x) for x in cfg.seeds], "selection_holdout": float(cfg.selection_holdout),
-        "models": models, "adaptivity": adapt,
+        "models": models, "floors": floors, "comparison": comparison, "adaptivity": adapt,
         "config": OmegaConf.to_container(cfg, resolve=True), "versions": versions(),
     }
     stages.run("report", write_report, results, ds, out, cfg)
