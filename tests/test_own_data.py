@@ -88,8 +88,12 @@ def test_readme_recipe_runs_as_written(tmp_path):
     # the Makefile's reproduce-quick line, with the tiny profile and one model to keep it short
     overrides = ["experiment=tiny", f"data={opts['DATA']}", *args, f"paths.root={tmp_path}/report",
                  "models=[zero]", "adaptivity.n_drivers=0"]
+    # without paths.root the report folder is named after the file ...
+    default = compose_cfg("reproduce", [o for o in overrides if not o.startswith("paths.root=")], hydra_node=True)
+    assert default.hydra.run.dir == f"reports/tiny-{custom_data_name(str(data))}"
+    # ... and paths.root moves it (the run below writes to tmp_path)
     cfg = compose_cfg("reproduce", overrides, hydra_node=True)
-    assert cfg.hydra.run.dir == f"reports/tiny-{custom_data_name(str(data))}"
+    assert cfg.hydra.run.dir == f"{tmp_path}/report"
     from carfollow.reproduce import run as reproduce
 
     cfg = compose_cfg("reproduce", overrides)
@@ -152,7 +156,7 @@ def test_collect_counts_each_job_once_whatever_its_drivers(tmp_path):
         folder.mkdir(parents=True)
         scores = {x: {"calibration": {}, "validation": {}} for x in drivers}
         (folder / "metrics.json").write_text(json.dumps({
-            "kind": "ddpg", "fit_seconds": seconds, "fit_seconds_all": seconds, "fit_seconds_scope": "job",
+            "kind": "ddpg", "seed": 0, "fit_seconds": seconds, "fit_seconds_all": seconds, "fit_seconds_scope": "job",
             "drivers": scores, "checkpoints": {x: f"{x}.pt" for x in drivers}}))
         return j
 

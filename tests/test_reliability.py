@@ -284,7 +284,9 @@ def test_sigterm_on_train_records_the_fit_time(tmp_path):
     cmd = [sys.executable, "-m", "carfollow.train", "model=ddpg_v", "data=custom", f"data.path={data}",
            f"paths.root={out}", "driver=a", "progress=false", "model.episodes=500", *TINY_DDPG]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    folder = out / "custom" / "ddpg_v" / "driver-a" / "seed-0"
+    from carfollow.config import custom_data_name
+
+    folder = out / custom_data_name(str(data)) / "ddpg_v" / "driver-a" / "seed-0"
     deadline = time.time() + 120
     while not (folder / "train_state" / "batch-0.pt").exists() and time.time() < deadline:
         time.sleep(0.1)
