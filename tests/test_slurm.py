@@ -121,7 +121,9 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
             assert state.exists(), f"no saved episode within 600 s: {(root / 'first.log').read_text()[-3000:]}"
             assert not metrics.exists(), "the DDPGvRT job finished before it could be cancelled"
             (cancelled,) = submitted(out)
-            subprocess.run(["scancel", cancelled], check=True, timeout=30)
+            # SIGKILL at once: plain scancel sends SIGTERM, which submitit's job ignores for SLURM's
+            # KillWait (30 s), time enough for a tiny job to finish (seen in CI)
+            subprocess.run(["scancel", "--signal=KILL", "--full", cancelled], check=True, timeout=30)
             first_rc = first.wait(timeout=300)  # submitit reads CANCELLED from sacct: the sweep fails
         finally:
             if first.poll() is None:
