@@ -43,7 +43,7 @@ def slurm_down() -> str | None:
     except subprocess.TimeoutExpired:
         return "sinfo: no answer from slurmctld in 8 s (tools/slurm-cluster.sh start)"
     states = out.stdout.split()
-    if out.returncode or not any(s.rstrip("*") in ("idle", "mix", "alloc") for s in states):
+    if out.returncode or not any(s.rstrip("*") in ("idle", "mix", "alloc", "comp") for s in states):
         return f"sinfo: no node up ({(out.stderr or ' '.join(states) or 'no nodes').strip()[:200]})"
     acct = subprocess.run(["sacct", "-n", "-X", "-S", "now-1minutes"], capture_output=True, text=True, timeout=20)
     if acct.returncode:  # submitit could not tell a cancelled job from a running one

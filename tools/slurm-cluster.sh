@@ -27,7 +27,7 @@ say() { echo "slurm-cluster: $*"; }
 
 running() { [ -f "$1" ] && kill -0 "$(cat "$1")" 2>/dev/null; }
 
-node_up() { sinfo -h -p "$PARTITION" -o %t 2>/dev/null | grep -Eq '^(idle|mix|alloc)'; }
+node_up() { sinfo -h -p "$PARTITION" -o %t 2>/dev/null | grep -Eq '^(idle|mix|alloc|comp)'; }
 
 accounting_up() { sacct -n -X -S now-1minutes -o JobID >/dev/null 2>&1; }
 
