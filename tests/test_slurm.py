@@ -24,7 +24,7 @@ from hydra import compose, initialize_config_dir
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR, slurm_job_id
 
-PROFILE = ["experiment=tiny", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0",
+PROFILE = ["experiment=tiny", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0", "overrides.ddpg.episodes=4",
            "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
 # the README's recipe, on the partition and account tools/slurm-cluster.sh makes
 SLURM = ["launcher=slurm", "launcher_args=['hydra.launcher.partition=cpu','hydra.launcher.account=carfollow',"
@@ -119,8 +119,10 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
             while not state.exists() and first.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.2)
             assert state.exists(), f"no saved episode within 600 s: {(root / 'first.log').read_text()[-3000:]}"
-            assert not metrics.exists(), "the DDPGvRT job finished before it could be cancelled"
             (cancelled,) = submitted(out)
+            # frozen first (SIGSTOP), so that it cannot finish between this check and the kill
+            subprocess.run(["scontrol", "suspend", cancelled], check=True, timeout=30)
+            assert not metrics.exists(), "the DDPGvRT job finished before it could be cancelled"
             # SIGKILL at once: plain scancel sends SIGTERM, which submitit's job ignores for SLURM's
             # KillWait (30 s), time enough for a tiny job to finish (seen in CI)
             subprocess.run(["scancel", "--signal=KILL", "--full", cancelled], check=True, timeout=30)
@@ -177,6 +179,7 @@ def test_a_cancelled_job_resumes_when_the_command_is_rerun(slurm_run):
     assert slurm_run["first_rc"] != 0
     assert sacct([cancelled])[cancelled].startswith("CANCELLED")
     m = json.loads((out / DDPG_JOB / "metrics.json").read_text())
-    assert m["invocations"] == 2 and m["slurm_job_id"] != cancelled
-    assert "resuming after episode 1 of 2" in job_log(out, m["slurm_job_id"])
+    # (not m["invocations"]: FitClock saves every 30 s, and a job killed sooner leaves no count)
+    assert m["slurm_job_id"] != cancelled
+    assert "resuming after episode 1 of 4" in job_log(out, m["slurm_job_id"])
     assert "resuming" not in job_log(out, cancelled)
