@@ -1,5 +1,5 @@
 # @package _global_
-# Every stage of the paper, small enough for ~15 minutes on 2 cores. What is smaller than the
+# Every stage of the paper, small (3 seeds: about 21 minutes on 2 cores, docs/performance.md). What is smaller than the
 # paper is printed at the top of the report (description).
 name: quick
 description: >-
