@@ -24,7 +24,7 @@ from hydra import compose, initialize_config_dir
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR, slurm_job_id
 
-PROFILE = ["experiment=tiny", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0", "overrides.ddpg.episodes=4",
+PROFILE = ["experiment=tiny", "seeds=[0]", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0", "overrides.ddpg.episodes=4",
            "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
 # the README's recipe, on the partition and account tools/slurm-cluster.sh makes
 SLURM = ["launcher=slurm", "launcher_args=['hydra.launcher.partition=cpu','hydra.launcher.account=carfollow',"
@@ -73,11 +73,14 @@ def run_env() -> dict:
 
 
 def numbers(results: dict) -> dict:
-    """What the report states, without timings, versions or paths."""
-    drop = {"fit_seconds", "checkpoints"}
-    return {"table1": results["table1"], "styles": results["styles"],
-            "models": {m: {k: v for k, v in r.items() if k not in drop}
-                       for m, r in results["models"].items()}}
+    """What the report states, without timings, versions or paths (at any depth: each seed's
+    entry under ``per_seed`` names its checkpoints too)."""
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k != "checkpoints" and not k.startswith("fit_seconds")}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    return {"table1": results["table1"], "styles": results["styles"], "models": strip(results["models"])}
 
 
 def sacct(job_ids) -> dict[str, str]:
