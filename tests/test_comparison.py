@@ -94,3 +94,24 @@ def test_summaries_leave_undefined_values_out():
     assert intra_summary(per_driver, "speed_rmspe") == (pytest.approx(0.2), pytest.approx(0.1))
     m = np.array([[0.0, 0.2, np.nan], [0.4, 0.0, 0.6], [0.8, 1.0, 0.0]])
     assert inter_summary(m)[0] == pytest.approx(0.6)
+
+
+def test_the_report_says_when_no_pair_can_be_separated_after_holm():
+    # 6 drivers, every difference of one sign: p = 2/64 each, Holm over 8 rows gives 0.25
+    rows = [{"model": f"m{i}", "n": 6, "nonzero": 6, "median_difference": -0.01, "statistic": 0.0,
+             "p": 2 / 64, "p_holm": min(1.0, 8 * 2 / 64), "verdict": "not distinguishable"} for i in range(8)]
+    results = {"models": {"ddpg_vrt": {}, **{r["model"]: {} for r in rows}},
+               "comparison": {"unit": "driver", "paired": rows}, "floors": {}}
+    text = paired_md(results)
+    assert "No model pair can be separated at 5 % by this design" in text
+    assert "adjusted p 0.250" in text and "at least 9 drivers" in text
+    results["models"]["ddpg_vrt"] = {"intra_mean": {k: {"mean": 0.2} for k in ("spacing_rmspe", "speed_rmspe")}}
+    results["comparison"]["ci"] = {"ddpg_vrt": {"intra_spacing_rmspe": {"mean": 0.3}, "intra_speed_rmspe": {"mean": 0.07}}}
+    lines = conclusions(results)
+    assert lines[0].startswith("**Not testable at this size**") and "6 drivers" in lines[0]
+    assert "this run's means are 30.0 % and 7.0 %" in lines[-1]  # the headline's seed-averaged means
+    # 9 drivers can: 8 x 2/512 = 0.031; no note then
+    for r in rows:
+        r.update(n=9, nonzero=9, p=2 / 512)
+    assert "No model pair can be separated" not in paired_md(results)
+    assert not conclusions(results)[0].startswith("**Not testable")

@@ -90,10 +90,16 @@ def test_pooled_spacing_mse_is_the_per_sample_mean_over_every_validation_sample(
     pooled = float(torch.cat(errors).mean())
     assert per_driver["d0"]["samples"] == 60 and per_driver["d1"]["samples"] == 240
     assert abs(pooled - np.mean([s["spacing_mse"] for s in per_driver.values()])) > 1.0  # they differ
-    results = {"models": {"idm": {"intra": per_driver, "collisions": {"validation": 1, "validation_periods": 5}}}}
+    per_driver["d1"]["collisions"] = 1  # collisions: summed over the drivers' validation periods
+    results = {"models": {"idm": {"intra": per_driver}}}
     table = real_data_md(results)
     row = next(ln for ln in table.splitlines() if ln.startswith("| IDM |"))
     assert row == f"| IDM | {pooled:.2f} | 200.00 | 1/5 |"
+    # several seeds: the mean over seeds [lowest, highest], counts per seed
+    other = {d: {**v, "spacing_mse": v["spacing_mse"] + 2.0, "collisions": 0} for d, v in per_driver.items()}
+    results = {"models": {"idm": {"intra": per_driver, "per_seed": {"0": {"intra": per_driver}, "1": {"intra": other}}}}}
+    row = next(ln for ln in real_data_md(results).splitlines() if ln.startswith("| IDM |"))
+    assert row == f"| IDM | {pooled + 1:.2f} [{pooled:.2f}, {pooled + 2:.2f}] | 100.00 [0.00, 200.00] | 1/5, 0/5 |"
     for name, (mse, coll) in FOLLOWNET_NGSIM.items():
         assert f"| {name} | {mse:.2f} | {coll:.2f} |" in table
     assert "calibration (training) split is larger" in table

@@ -143,25 +143,48 @@ def bounds_md(results: dict) -> str:
                       "`model.upper`):", "", *lines])
 
 
+def _pooled_mse_collisions(intra: list[dict]) -> tuple[float | None, int, int]:
+    """Spacing MSE pooled over every validation sample of every driver, and the collisions and
+    periods summed over drivers, from one seed's per-driver validation scores."""
+    samples = [s.get("samples") for s in intra]
+    if intra and all(samples):
+        mse = sum(s["spacing_mse"] * n for s, n in zip(intra, samples)) / sum(samples)
+    else:
+        mse = intra[0].get("spacing_mse") if len(intra) == 1 else None
+    return mse, int(sum(s.get("collisions", 0) for s in intra)), int(sum(s.get("periods", 0) for s in intra))
+
+
+def _spread(values: list, digits: int) -> str:
+    """One value, or the mean over seeds with the lowest and highest seed."""
+    vals = [v for v in values if v is not None and np.isfinite(v)]
+    if not vals:
+        return "–"
+    if len(values) == 1:
+        return _f(vals[0], digits)
+    return f"{_f(float(np.mean(vals)), digits)} [{_f(min(vals), digits)}, {_f(max(vals), digits)}]"
+
+
 def real_data_md(results: dict) -> str:
     """Spacing MSE (m^2) and collisions per thousand events, the figures car-following benchmarks
     report, with FollowNet's published NGSIM numbers as a labelled reference."""
-    rows = []
+    rows, several = [], False
     for m, r in results["models"].items():
-        intra = list(r.get("intra", {}).values())
-        samples = [s.get("samples") for s in intra]
-        if intra and all(samples):  # pooled over every validation sample of every driver
-            mse = sum(s["spacing_mse"] * n for s, n in zip(intra, samples)) / sum(samples)
-        else:
-            mse = intra[0]["spacing_mse"] if len(intra) == 1 else None
-        c = r["collisions"]
-        per_k = 1000.0 * c["validation"] / c["validation_periods"] if c["validation_periods"] else None
-        rows.append(f"| {F.label(m)} | {_f(mse, 2)} | {_f(per_k, 2)} | {c['validation']}/{c['validation_periods']} |")
+        per_seed = r.get("per_seed") or {"0": {"intra": r.get("intra", {})}}
+        mses, per_ks, counts = [], [], []
+        for seed_result in per_seed.values():
+            mse, coll, periods = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
+            mses.append(mse)
+            per_ks.append(1000.0 * coll / periods if periods else None)
+            counts.append(f"{coll}/{periods}")
+        several |= len(per_seed) > 1
+        rows.append(f"| {F.label(m)} | {_spread(mses, 2)} | {_spread(per_ks, 2)} | {', '.join(counts)} |")
+    seeds_note = (" With several seeds each cell is the mean over the seeds [lowest, highest seed], and the "
+                  "collision counts are listed per seed." if several else "")
     ref = [f"| {name} | {mse:.2f} | {coll:.2f} |" for name, (mse, coll) in FOLLOWNET_NGSIM.items()]
     return "\n".join([
         "Spacing MSE is the per-sample mean of the squared spacing error over every validation sample of every "
         "event pooled (as FollowNet computes its test MSE); collisions per thousand validation events count the "
-        "events in which the simulated spacing reached 0.", "",
+        f"events in which the simulated spacing reached 0.{seeds_note}", "",
         "| Model (this run) | spacing MSE, m² | collisions per 1000 events | collisions |", "|---|---|---|---|", *rows, "",
         "Reference, not a like-for-like comparison: FollowNet's published NGSIM test results (Chen et al., "
         "Sci. Data 10:828, 2023). Their calibration (training) split is larger than the calibration events "
@@ -194,7 +217,33 @@ def paired_md(results: dict) -> str:
         lines += ["", f"With {min(r['nonzero'] for r in small)} non-zero differences the smallest possible two-sided "
                   f"p is {2 / 2 ** min(r['nonzero'] for r in small):.3f}: no pair can be separated at 5 % on so few "
                   f"{unit}s."]
+    lines += _holm_floor_note(rows, unit)
     return "\n".join(lines)
+
+
+def _holm_floor(rows: list[dict]) -> tuple[float, int, int] | None:
+    """The smallest Holm-adjusted p the design allows, with the family size m and the most non-zero
+    paired differences n: the smallest two-sided Wilcoxon p on n differences is 2 / 2**n (every
+    difference of one sign), and Holm multiplies the smallest p of m rows by m. None: fewer than
+    two model rows (nothing to correct)."""
+    family = [r for r in rows if not r.get("floor") and r.get("p") is not None and np.isfinite(r["p"])]
+    if len(family) < 2:
+        return None
+    m, n = len(family), max(r["nonzero"] for r in family)
+    return min(1.0, m * 2 / 2 ** n), m, n
+
+
+def _holm_floor_note(rows: list[dict], unit: str, alpha: float = 0.05) -> list[str]:
+    """Says so when the design cannot separate any model pair."""
+    got = _holm_floor(rows)
+    if got is None or got[0] < alpha:
+        return []
+    floor, m, n = got
+    need = int(np.floor(np.log2(2 * m / alpha))) + 1
+    return ["", f"**No model pair can be separated at 5 % by this design:** with at most {n} non-zero paired "
+            f"differences the smallest possible two-sided p is 2/2^{n} = {2 / 2 ** n:.4f}, and Holm's correction over "
+            f"{m} model rows makes the smallest possible adjusted p {floor:.3f}. Every verdict here is therefore "
+            f"'not distinguishable' whatever the errors; separating a pair needs at least {need} {unit}s."]
 
 
 def table4_md(t4: dict | None, t4_ci: dict | None = None) -> str:
@@ -277,6 +326,12 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
                      "separate them)")
     if groups["worse"]:
         parts.append(f"higher than that of {', '.join(groups['worse'])}")
+    got = _holm_floor(rows)
+    if got is not None and got[0] >= 0.05:
+        return (f"**Not testable at this size**: no paired test over {got[2]} {unit}s with Holm's correction over "
+                f"{got[1]} models can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
+                f"whether DDPGvRT's intra-driver validation {what} error is lower than the others'; the means and "
+                "intervals in the headline are descriptive only.")
     tag = ("**Supported**" if len(groups["better"]) == len(rows) else
            "**Not supported**" if not groups["better"] else "**Partly supported**")
     return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
@@ -304,9 +359,13 @@ def conclusions(results: dict) -> list[str]:
                            f"and the memoryless one {_ci(comp['ci'].get('memoryless_oracle', {}).get('intra_spacing_rmspe'))} "
                            "validation spacing RMSPE: no model can be expected below the first, and a model of the current "
                            "state alone not below the second.")
+        # the headline's means (seeds averaged per driver), not the first seed's
+        ci = (comp.get("ci") or {}).get("ddpg_vrt") or {}
+        sp = (ci.get("intra_spacing_rmspe") or {}).get("mean", intra("ddpg_vrt"))
+        sv = (ci.get("intra_speed_rmspe") or {}).get("mean", intra("ddpg_vrt", "speed_rmspe"))
         out.append(f"_Aside, not a comparison (other drivers, other data): the paper reports 18 % spacing and 5 % speed "
-                   f"error for DDPGvRT on the Shanghai drivers; this run's means are {100 * intra('ddpg_vrt'):.1f} % and "
-                   f"{100 * intra('ddpg_vrt', 'speed_rmspe'):.1f} %._")
+                   f"error for DDPGvRT on the Shanghai drivers; this run's means are {100 * sp:.1f} % and "
+                   f"{100 * sv:.1f} %._")
     iv = comp.get("inter_vs_intra") or []
     if iv:
         higher = [r for r in iv if r["verdict"] == "better"]  # intra lower than inter
