@@ -4,8 +4,9 @@ PY ?= .venv/bin/python
 export OMP_NUM_THREADS ?= 1
 DATA ?= synthetic
 ARGS ?=
-SEEDS ?=
-# SEEDS=3 -> seeds=[0,1,2] (a profile's own seeds when unset)
+# SEEDS=3 -> seeds=[0,1,2]; unset: the profile's own seeds (full: the paper's one), except the
+# NGSIM data, whose real-data protocol trains 3 seeds (docs/results-ngsim.md)
+SEEDS ?= $(if $(filter ngsim_%,$(DATA)),3,)
 SEED_ARG = $(if $(SEEDS),seeds=[$(shell seq -s, 0 $$(($(SEEDS) - 1)))])
 LOGDIR ?= reports
 
@@ -35,7 +36,7 @@ data: ## Generate the default synthetic drivers into runs/data/
 describe: ## Table 1, styles and Figure 3 of a dataset (DATA=path, default the synthetic drivers)
 	$(PY) -m carfollow.describe $(if $(filter synthetic,$(DATA)),runs/data/synthetic-d20-p100-s0,$(DATA)) --figure runs/figure3.png --force
 
-reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); DATA=ngsim_i80 for NGSIM, SEEDS=3 for seeds 0-2
+reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); SEEDS=3 for seeds 0-2; DATA=ngsim_i80 or ngsim_transfollower: NGSIM, 3 seeds
 	$(PY) -m carfollow.reproduce experiment=full data=$(DATA) $(SEED_ARG) $(ARGS)
 
 reproduce-quick: ## Every stage of the paper, small (3 seeds; about 21 min on 2 cores, docs/performance.md)

@@ -69,6 +69,12 @@ class DataConfig:
     """Share of each driver's periods drawn for calibration when the file carries no split (a native
     table without a ``split`` column; of an event file's events when it is named neither
     ``val*`` nor ``test*``); the paper's 70/30."""
+    episode_periods: int = 70
+    """Calibration periods per DDPG episode for a driver holding more (the default of every DDPG
+    model's ``periods_per_episode``, which ``model.periods_per_episode=N`` replaces): 70, the paper's
+    episode, for periods about as long as the paper's. NGSIM I-80 sets 25, because its pairs are
+    about three times as long as a paper-like period, so that an episode holds about as many steps
+    as the paper's (docs/deviations.md item 30)."""
     allow_pickle: bool = True
     """Read ``.npy`` event files that hold pickled objects (object arrays of events, dicts of
     arrays; e.g. the TransFollower files). Unpickling can run code from the file: only for files

@@ -64,9 +64,15 @@ def resolve_drivers(ds: Dataset, driver: str) -> list[str]:
 def model_node(cfg: DictConfig) -> DictConfig:
     """The model config with this kind's ``tweaks`` laid over it."""
     tweaks = OmegaConf.create(cfg.tweaks or "{}")
-    if cfg.model.kind in tweaks:  # merging into the typed node rejects unknown keys
-        return OmegaConf.merge(cfg.model, tweaks[cfg.model.kind])
-    return cfg.model
+    if cfg.model.kind not in tweaks:
+        return cfg.model
+    # a merge detaches the node from the train config, where its interpolations (e.g. DDPG's
+    # ``periods_per_episode: ${data.episode_periods}``) resolve: resolve them first
+    node = OmegaConf.merge(cfg.model)
+    for key in cfg.model:
+        if OmegaConf.is_interpolation(cfg.model, key):
+            node[key] = cfg.model[key]
+    return OmegaConf.merge(node, tweaks[cfg.model.kind])  # the typed node rejects unknown keys
 
 
 #: Keys of the train config that cannot change a job's results.

@@ -77,3 +77,23 @@ def test_cli_writes_only_below_paths_root(tmp_path):
     folder = tmp_path / "out" / custom_data_name(str(data)) / "zero" / "driver-a" / "seed-0"
     metrics = json.loads((folder / "metrics.json").read_text())
     assert metrics["drivers"]["a"]["calibration"]["periods"] == 3
+
+
+@pytest.mark.parametrize("model", ["ddpg_s", "ddpg_v", "ddpg_srt", "ddpg_vrt"])
+def test_ddpg_episode_periods_follow_the_data_unless_the_model_sets_them(model):
+    from omegaconf import OmegaConf
+
+    from carfollow.train import model_node
+
+    def periods(overrides, tweaks=None):
+        cfg = compose_train([f"model={model}", *overrides] + ([f"tweaks='{tweaks}'"] if tweaks else []))
+        return OmegaConf.to_object(model_node(cfg)).periods_per_episode
+
+    assert periods(["data=synthetic"]) == 70                      # the paper's episode
+    assert periods(["data=ngsim_i80"]) == 25                      # long pairs: about the paper's steps
+    assert periods(["data=ngsim_transfollower"]) == 70
+    assert periods(["data=ngsim_i80", "data.episode_periods=40"]) == 40
+    assert periods(["data=ngsim_i80", "model.periods_per_episode=60"]) == 60   # the model's own key wins
+    # a job's tweaks (as reproduce passes them) detach the node: the data's value still resolves
+    assert periods(["data=ngsim_i80"], tweaks='{"ddpg": {"episodes": 3}}') == 25
+    assert periods(["data=ngsim_i80"], tweaks='{"ddpg": {"periods_per_episode": 10}}') == 10

@@ -7,3 +7,6 @@ path: ../shared/data/ngsim_i80
 format: ngsim_i80
 pooled: true
 report_suffix: -ngsim_i80
+# A pair is ~65 s (median), about three times a paper-like period (the synthetic drivers': ~25 s),
+# so an episode of 25 pairs holds about the steps of the paper's 70 periods (docs/deviations.md 30).
+episode_periods: 25

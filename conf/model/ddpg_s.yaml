@@ -8,3 +8,5 @@ name: ddpg_s
 reward: spacing
 history: 1
 hidden: 30
+# an episode's periods for a driver holding more: the data's recommendation (data.episode_periods)
+periods_per_episode: ${data.episode_periods}

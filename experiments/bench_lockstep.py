@@ -1,0 +1,76 @@
+"""What K agents in one lockstep DDPG trainer cost against one agent alone: the figure behind
+"drivers x seeds in one process" (3 seeds of a pooled driver are K = 3; the quick profile's
+6 drivers x 3 seeds are K = 18).
+
+    python experiments/bench_lockstep.py                        # RT shapes (history 10, 100 hidden)
+    python experiments/bench_lockstep.py --history 1 --hidden 30   # DDPGv / DDPGs shapes
+    python experiments/bench_lockstep.py --agents 1 3 20        # other K
+
+What is timed: one learning episode after replay start (every agent-step is an environment step
+plus one DDPG update on a minibatch of 256), on deterministic stand-in periods (4 x 40 s per
+agent), one thread, subnormals flushed and freed memory kept as in training; CPU time of this
+process, so other load on the machine inflates it less. Printed per K: agent-steps per CPU
+second, lockstep steps per CPU second (one step of all K agents), and the cost of the K agents
+relative to K = 1 (time for the same steps per agent; K x the K = 1 time would be no gain).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+
+def measure(K: int, history: int, hidden: int) -> dict:
+    import torch
+    from bench_ddpg import synthetic_periods
+
+    from carfollow.data import Dataset
+    from carfollow.models.ddpg.config import DDPGConfig
+    from carfollow.models.ddpg.trainer import BatchTrainer
+
+    ds = Dataset([p for k in range(K) for p in synthetic_periods(f"d{k}", 4, 401, k)])
+    cfg = DDPGConfig(name="lockstep", history=history, hidden=hidden, episodes=2, replay_start=300,
+                     max_agents_per_batch=K, selection="last")
+    trainer = BatchTrainer(cfg, ds.drivers, ds, 0, Path(os.devnull), progress=False, holdout=0.0)
+    torch.set_flush_denormal(True)
+    trainer._run_episode()  # fills the memory past replay start; updates begin
+    c0 = time.process_time()
+    stats = trainer._run_episode()
+    cpu = time.process_time() - c0
+    steps = int(stats["steps"].sum())
+    return {"K": K, "agent_steps": steps, "cpu_s": cpu, "agent_rate": steps / cpu, "lockstep_rate": steps / K / cpu}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agents", type=int, nargs="+", default=[1, 3, 6, 18, 20])
+    ap.add_argument("--history", type=int, default=10)
+    ap.add_argument("--hidden", type=int, default=100)
+    args = ap.parse_args()
+
+    from carfollow.runtime import keep_freed_memory, set_threads
+
+    set_threads(1)
+    keep_freed_memory()
+    rows = [measure(K, args.history, args.hidden) for K in args.agents]
+    base = next((r for r in rows if r["K"] == 1), None)
+    print(f"\nhistory {args.history}, {args.hidden} hidden units, one learning episode, CPU time:\n")
+    print(f"{'K':>4s} {'agent-steps':>12s} {'CPU s':>8s} {'agent-steps/s':>14s} {'lockstep steps/s':>17s} "
+          f"{'cost vs K = 1':>14s}")
+    for r in rows:
+        rel = f"{base['agent_rate'] / r['agent_rate'] * r['K']:.2f}x" if base else "-"
+        print(f"{r['K']:4d} {r['agent_steps']:12d} {r['cpu_s']:8.2f} {r['agent_rate']:14.0f} "
+              f"{r['lockstep_rate']:17.0f} {rel:>14s}")
+    print("\ncost vs K = 1: CPU time of K agents for the same steps per agent, in units of one agent alone "
+          "(K.00x: batching gains nothing; 1.00x: K agents for the price of one)")
+
+
+if __name__ == "__main__":
+    main()
