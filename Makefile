@@ -39,7 +39,7 @@ describe: ## Table 1, styles and Figure 3 of a dataset (DATA=path, default the s
 reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episodes); SEEDS=3 for seeds 0-2; DATA=ngsim_i80 or ngsim_transfollower: NGSIM, 3 seeds
 	$(PY) -m carfollow.reproduce experiment=full data=$(DATA) $(SEED_ARG) $(ARGS)
 
-reproduce-quick: ## Every stage of the paper, small (3 seeds; about 21 min on 2 cores, docs/performance.md)
+reproduce-quick: ## Every stage of the paper, small (3 seeds; about 13 min on 2 cores, docs/performance.md)
 	$(PY) -m carfollow.reproduce experiment=quick data=$(DATA) $(SEED_ARG) $(ARGS)
 
 traffic: ## Learned drivers in traffic (string stability, ring waves, traffic mix, platoons) on REPORT's models (default reports/quick)
