@@ -316,6 +316,12 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
     rows = [r for r in rows if not r.get("floor")]
     if not rows:
         return None
+    got = _holm_floor(rows)
+    if got is not None and got[0] >= 0.05:
+        return (f"**Not testable at this size**: no paired test over {got[2]} {unit}s with Holm's correction over "
+                f"{got[1]} models can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
+                f"whether DDPGvRT's intra-driver validation {what} error is lower than the others'; the means and "
+                "intervals in the headline are descriptive only.")
     groups = {v: [F.label(r["model"]) for r in rows if r["verdict"] == v]
               for v in ("better", "not distinguishable", "worse")}
     parts = []
@@ -326,12 +332,6 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
                      "separate them)")
     if groups["worse"]:
         parts.append(f"higher than that of {', '.join(groups['worse'])}")
-    got = _holm_floor(rows)
-    if got is not None and got[0] >= 0.05:
-        return (f"**Not testable at this size**: no paired test over {got[2]} {unit}s with Holm's correction over "
-                f"{got[1]} models can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
-                f"whether DDPGvRT's intra-driver validation {what} error is lower than the others'; the means and "
-                "intervals in the headline are descriptive only.")
     tag = ("**Supported**" if len(groups["better"]) == len(rows) else
            "**Not supported**" if not groups["better"] else "**Partly supported**")
     return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
