@@ -115,3 +115,36 @@ def test_the_report_says_when_no_pair_can_be_separated_after_holm():
         r.update(n=9, nonzero=9, p=2 / 512)
     assert "No model pair can be separated" not in paired_md(results)
     assert not conclusions(results)[0].startswith("**Not testable")
+
+
+def test_the_headline_of_a_pooled_driver_with_seeds_shows_every_seed_not_the_first():
+    # Found on the NGSIM I-80 run: the pooled cell and the collision count were seed 0's alone
+    # (a failed seed 0 made DDPGs read 4.441 and 20/20 while seeds 1, 2 scored 0.400 and 0.439).
+    def seed(v, coll):
+        return {"intra": {"pooled": {"spacing_rmspe": v, "speed_rmspe": v / 4, "collisions": coll, "periods": 20}},
+                "checkpoints": {}}
+
+    model = {"kind": "ddpg", "fit_seconds": 9.0, "intra": seed(4.441, 20)["intra"], "checkpoints": {},
+             "collisions": {"validation": 20, "validation_periods": 20},
+             "intra_mean": {"spacing_rmspe": {"mean": 4.441}, "speed_rmspe": {"mean": 1.11}},
+             "per_seed": {"0": seed(4.441, 20), "1": seed(0.400, 0), "2": seed(0.439, 1)}}
+    comp = {"unit": "period", "seeds": ["0", "1", "2"],
+            "ci": {"ddpg_s": {"period_spacing_rmspe": {"mean": 1.8, "low": 1.6, "high": 2.5, "n": 20}}}}
+    row = next(line for line in headline_md({"models": {"ddpg_s": model}, "comparison": comp}).splitlines()
+               if line.startswith("| DDPGs"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == f"{np.mean([4.441, 0.400, 0.439]):.3f} [0.400, 4.441]; per period 1.800 [1.600, 2.500]"
+    assert cells[2] == f"{np.mean([4.441, 0.400, 0.439]) / 4:.3f} [0.100, 1.110]"
+    assert cells[5] == "21/60"
+    # one seed: its value alone, its own count
+    one = {**model, "per_seed": {"0": seed(4.441, 20)}}
+    row = next(line for line in headline_md({"models": {"ddpg_s": one}, "comparison": {**comp, "seeds": ["0"]}})
+               .splitlines() if line.startswith("| DDPGs"))
+    assert "| 4.441; per period" in row and "| 20/20 |" in row
+    # a kind without a seed (Loess) holds the first seed's models under every seed: counted once
+    same = {"intra": {"pooled": {"spacing_rmspe": 0.5, "speed_rmspe": 0.1, "collisions": 1, "periods": 20}},
+            "checkpoints": {"pooled": "loess.pt"}}
+    loess = {**model, "per_seed": {s: same for s in ("0", "1", "2")}}
+    row = next(line for line in headline_md({"models": {"loess": loess}, "comparison": comp}).splitlines()
+               if line.startswith("| Loess"))
+    assert "| 0.500 |" in row and "| 1/20 |" in row

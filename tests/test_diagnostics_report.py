@@ -100,6 +100,11 @@ def test_pooled_spacing_mse_is_the_per_sample_mean_over_every_validation_sample(
     results = {"models": {"idm": {"intra": per_driver, "per_seed": {"0": {"intra": per_driver}, "1": {"intra": other}}}}}
     row = next(ln for ln in real_data_md(results).splitlines() if ln.startswith("| IDM |"))
     assert row == f"| IDM | {pooled + 1:.2f} [{pooled:.2f}, {pooled + 2:.2f}] | 100.00 [0.00, 200.00] | 1/5, 0/5 |"
+    # a kind without a seed (Loess) holds the same checkpoints under every seed: one value, one count
+    same = {"intra": per_driver, "checkpoints": {"d0": "loess-d0.pt", "d1": "loess-d1.pt"}}
+    results = {"models": {"loess": {"intra": per_driver, "per_seed": {"0": same, "1": same, "2": same}}}}
+    row = next(ln for ln in real_data_md(results).splitlines() if ln.startswith("| Loess |"))
+    assert row == f"| Loess | {pooled:.2f} | 200.00 | 1/5 |"
     for name, (mse, coll) in FOLLOWNET_NGSIM.items():
         assert f"| {name} | {mse:.2f} | {coll:.2f} |" in table
     assert "calibration (training) split is larger" in table

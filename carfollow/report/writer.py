@@ -93,7 +93,11 @@ def _interval_note(results: dict) -> str:
     over = f"{len(seeds)} seeds averaged per driver, then " if len(seeds) > 1 and unit == "drivers" else ""
     return (f"Mean [95 % bootstrap confidence interval] over {unit} ({over}BCa bootstrap, scipy.stats; "
             f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}). Undefined values (NaN: a set whose observed "
-            "speeds are all zero) are counted and left out.")
+            "speeds are all zero) are counted and left out."
+            + (" The pooled driver's own value is the mean over the seeds [lowest, highest seed]."
+               if len(seeds) > 1 and unit != "drivers" else "")
+            + (" Collisions are counted over every seed's models (a kind without a seed, Loess, once)."
+               if len(seeds) > 1 else ""))
 
 
 def headline_md(results: dict) -> str:
@@ -101,24 +105,27 @@ def headline_md(results: dict) -> str:
     ci = comp.get("ci") or {}
     pooled = comp.get("unit") == "period"
     lines = ["| Model | intra spacing RMSPE | intra speed RMSPE | inter spacing RMSPE | inter speed RMSPE | "
-             "collisions (intra) | fit time, job-seconds |", "|---|---|---|---|---|---|---|"]
+             "collisions (intra, every seed) | fit time, job-seconds |", "|---|---|---|---|---|---|---|"]
 
     def cell(name, r, level, metric):
         got = ci.get(name, {}).get(f"{level}_{metric}")
-        if pooled and level == "intra":  # one driver: the pooled value, and the interval over periods beside it
+        if pooled and level == "intra":  # one driver: the pooled value (over seeds: mean [lowest, highest]),
+            # and the interval over periods beside it
             per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
-            mean = r.get("intra_mean", {}).get(metric, {}).get("mean")
-            return _f(mean) + (f"; per period {_ci(per)}" if per else "")
+            seeds = [v for v in _seed_pooled(r, metric) if v is not None]
+            if not seeds:
+                seeds = [r.get("intra_mean", {}).get(metric, {}).get("mean")]
+            return _spread(seeds, 3) + (f"; per period {_ci(per)}" if per else "")
         if got:
             return _ci(got)
         d = r.get(f"{level}_mean", {}).get(metric)
         return f"{_f(d.get('mean'))} ± {_f(d.get('std'))}" if d else "–"
 
     for m, r in results["models"].items():
-        c = r["collisions"]
+        coll, n = _seed_collisions(r)
         lines.append(f"| {F.label(m)} | {cell(m, r, 'intra', 'spacing_rmspe')} | {cell(m, r, 'intra', 'speed_rmspe')} | "
                      f"{cell(m, r, 'inter', 'spacing_rmspe')} | {cell(m, r, 'inter', 'speed_rmspe')} | "
-                     f"{c['validation']}/{c['validation_periods']} | {r['fit_seconds']:.0f} |")
+                     f"{coll}/{n} | {r['fit_seconds']:.0f} |")
     for f, r in (results.get("floors") or {}).items():
         coll = sum(s["collisions"] for s in r.get("intra", {}).values())
         n = sum(s["periods"] for s in r.get("intra", {}).values())
@@ -126,6 +133,42 @@ def headline_md(results: dict) -> str:
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
     return "\n".join(lines)
+
+
+def _distinct_seeds(r: dict) -> list[dict]:
+    """The entry's per-seed results, a seed-free kind's (Loess: every seed holds the first seed's
+    models, the same checkpoints) once; without ``per_seed``, the entry itself as its one seed."""
+    per_seed = r.get("per_seed") or {"0": {"intra": r.get("intra", {}), "checkpoints": r.get("checkpoints", {})}}
+    out, seen = [], set()
+    for seed_result in per_seed.values():
+        key = json.dumps(seed_result.get("checkpoints") or {}, sort_keys=True)
+        if seed_result.get("checkpoints") and key in seen:
+            continue
+        seen.add(key)
+        out.append(seed_result)
+    return out
+
+
+def _seed_pooled(r: dict, metric: str) -> list:
+    """One pooled driver's validation ``metric``, one value per distinct seed."""
+    out = []
+    for seed_result in _distinct_seeds(r):
+        intra = list((seed_result.get("intra") or {}).values())
+        out.append(intra[0].get(metric) if len(intra) == 1 else None)
+    return out
+
+
+def _seed_collisions(r: dict) -> tuple[int, int]:
+    """Validation collisions and periods summed over every distinct seed (the entry's own count
+    without ``per_seed``)."""
+    if not r.get("per_seed"):
+        c = r["collisions"]
+        return int(c["validation"]), int(c["validation_periods"])
+    coll = periods = 0
+    for seed_result in _distinct_seeds(r):
+        _, k, n = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
+        coll, periods = coll + k, periods + n
+    return coll, periods
 
 
 def bounds_md(results: dict) -> str:
@@ -169,17 +212,17 @@ def real_data_md(results: dict) -> str:
     report, with FollowNet's published NGSIM numbers as a labelled reference."""
     rows, several = [], False
     for m, r in results["models"].items():
-        per_seed = r.get("per_seed") or {"0": {"intra": r.get("intra", {})}}
+        distinct = _distinct_seeds(r)
         mses, per_ks, counts = [], [], []
-        for seed_result in per_seed.values():
+        for seed_result in distinct:
             mse, coll, periods = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
             mses.append(mse)
             per_ks.append(1000.0 * coll / periods if periods else None)
             counts.append(f"{coll}/{periods}")
-        several |= len(per_seed) > 1
+        several |= len(distinct) > 1
         rows.append(f"| {F.label(m)} | {_spread(mses, 2)} | {_spread(per_ks, 2)} | {', '.join(counts)} |")
     seeds_note = (" With several seeds each cell is the mean over the seeds [lowest, highest seed], and the "
-                  "collision counts are listed per seed." if several else "")
+                  "collision counts are listed per seed (a kind without a seed, Loess, once)." if several else "")
     ref = [f"| {name} | {mse:.2f} | {coll:.2f} |" for name, (mse, coll) in FOLLOWNET_NGSIM.items()]
     return "\n".join([
         "Spacing MSE is the per-sample mean of the squared spacing error over every validation sample of every "
