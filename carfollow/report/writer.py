@@ -112,10 +112,7 @@ def headline_md(results: dict) -> str:
         if pooled and level == "intra":  # one driver: the pooled value (over seeds: mean [lowest, highest]),
             # and the interval over periods beside it
             per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
-            seeds = [v for v in _seed_pooled(r, metric) if v is not None]
-            if not seeds:
-                seeds = [r.get("intra_mean", {}).get(metric, {}).get("mean")]
-            return _spread(seeds, 3) + (f"; per period {_ci(per)}" if per else "")
+            return _spread(_seed_pooled(r, metric), 3) + (f"; per period {_ci(per)}" if per else "")
         if got:
             return _ci(got)
         d = r.get(f"{level}_mean", {}).get(metric)
@@ -127,8 +124,7 @@ def headline_md(results: dict) -> str:
                      f"{cell(m, r, 'inter', 'spacing_rmspe')} | {cell(m, r, 'inter', 'speed_rmspe')} | "
                      f"{coll}/{n} | {r['fit_seconds']:.0f} |")
     for f, r in (results.get("floors") or {}).items():
-        coll = sum(s["collisions"] for s in r.get("intra", {}).values())
-        n = sum(s["periods"] for s in r.get("intra", {}).values())
+        _, coll, n = _pooled_mse_collisions(list(r.get("intra", {}).values()))
         lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
@@ -159,11 +155,7 @@ def _seed_pooled(r: dict, metric: str) -> list:
 
 
 def _seed_collisions(r: dict) -> tuple[int, int]:
-    """Validation collisions and periods summed over every distinct seed (the entry's own count
-    without ``per_seed``)."""
-    if not r.get("per_seed"):
-        c = r["collisions"]
-        return int(c["validation"]), int(c["validation_periods"])
+    """Validation collisions and periods summed over every distinct seed."""
     coll = periods = 0
     for seed_result in _distinct_seeds(r):
         _, k, n = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
