@@ -12,6 +12,7 @@ import numpy as np
 
 from ..data.dataset import Dataset, Period
 from ..experiments.validation import rollout_periods
+from . import seeds as S
 
 LABELS = {"ddpg_s": "DDPGs", "ddpg_v": "DDPGv", "ddpg_vrt": "DDPGvRT", "ddpg_srt": "DDPGsRT", "idm": "IDM",
           "rnn": "RNN", "loess": "Loess", "nna": "NNa", "nna_rt": "NNaRT", "zero": "Zero acc."}
@@ -35,30 +36,46 @@ def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float
 FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero_acceleration": ("grey", "-.")}
 
 
+def _seed_range(r: dict, metric: str) -> tuple[float, float, float]:
+    """A pooled driver's value over its seeds: mean, lowest, highest."""
+    vals = np.array([v for v in S.pooled_values(r, metric) if v is not None], dtype=float)
+    vals = vals[np.isfinite(vals)]
+    return (float(vals.mean()), float(vals.min()), float(vals.max())) if len(vals) else (np.nan,) * 3
+
+
 def fig7_errors(results: dict, path: Path) -> Path:
     """Mean and 95 % bootstrap interval over drivers of intra- and inter-driver validation errors,
-    with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines."""
+    with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines. On
+    pooled data (one driver, no inter-driver validation) one bar per model: the pooled value, mean
+    over the seeds with the lowest and highest seed as whiskers."""
     models = list(results["models"])
-    with_ci = bool((results.get("comparison") or {}).get("ci"))
+    comp = results.get("comparison") or {}
+    with_ci = bool(comp.get("ci"))
+    pooled = comp.get("unit") == "period"
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
-    width = 0.38
+    levels = (("intra", "#4c72b0"),) if pooled else (("intra", "#4c72b0"), ("inter", "#dd8452"))
+    width = 0.76 / len(levels)
     x = np.arange(len(models))
     for ax, metric, title in zip(axes, ("spacing_rmspe", "speed_rmspe"), ("(a) Spacing", "(b) Speed")):
         tops = []
-        for k, (level, color) in enumerate((("intra", "#4c72b0"), ("inter", "#dd8452"))):
-            vals = np.array([_interval(results, m, level, metric) for m in models], dtype=float)
+        for k, (level, color) in enumerate(levels):
+            vals = np.array([_seed_range(results["models"][m], metric) if pooled else
+                             _interval(results, m, level, metric) for m in models], dtype=float)
             means, low, high = vals[:, 0], vals[:, 1], vals[:, 2]
-            pos = x + (k - 0.5) * width
+            pos = x + (k - (len(levels) - 1) / 2) * width
             err = np.nan_to_num(np.vstack([means - low, high - means]), nan=0.0).clip(min=0.0)
             ax.bar(pos, means, width, yerr=err, capsize=3, color=color, ecolor="black",
-                   label="intra-driver" if level == "intra" else "inter-driver")
+                   label="pooled driver" if pooled else "intra-driver" if level == "intra" else "inter-driver")
             tops.append((pos, means, np.where(np.isfinite(high), high, means)))
         floor_tops = []
         for f, r in (results.get("floors") or {}).items():
-            mean = _interval(results, f, "intra", metric)[0] if with_ci else r["intra_mean"][metric]["mean"]
+            if pooled:
+                mean = _seed_range(r, metric)[0]
+            else:
+                mean = _interval(results, f, "intra", metric)[0] if with_ci else r["intra_mean"][metric]["mean"]
             if np.isfinite(mean) and mean <= 1.0:  # zero acceleration drifts far off the scale of the models
                 color, ls = FLOOR_STYLE.get(f, ("black", "--"))
-                ax.axhline(mean, color=color, ls=ls, lw=1.2, label=f"{r['label']} (intra) {mean:.3f}")
+                ax.axhline(mean, color=color, ls=ls, lw=1.2, label=f"{r['label']}{'' if pooled else ' (intra)'} {mean:.3f}")
                 floor_tops.append(mean)
         # A diverged model (RMSPE >> 1) would flatten every other bar: cap the axis at the
         # sensible models' range and print the value of any bar that leaves it.
@@ -75,8 +92,13 @@ def fig7_errors(results: dict, path: Path) -> Path:
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=3, frameon=False)
-    what = "95 % bootstrap confidence interval" if with_ci else "standard deviation"
-    fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)")
+    if pooled:
+        seeds = len(comp.get("seeds") or [None])
+        fig.suptitle("Validation errors of the pooled driver (Figure 7)" + (
+            f": mean over {seeds} seeds, whiskers from the lowest to the highest seed" if seeds > 1 else ""))
+    else:
+        what = "95 % bootstrap confidence interval" if with_ci else "standard deviation"
+        fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

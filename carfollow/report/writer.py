@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 from ..data.dataset import Dataset
 from ..models import load_checkpoint
 from . import figures as F
+from . import seeds as S
 from .uncertainty import mean_ci
 
 log = logging.getLogger(__name__)
@@ -112,65 +113,45 @@ def headline_md(results: dict) -> str:
         if pooled and level == "intra":  # one driver: the pooled value (over seeds: mean [lowest, highest]),
             # and the interval over periods beside it
             per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
-            return _spread(_seed_pooled(r, metric), 3) + (f"; per period {_ci(per)}" if per else "")
+            return _spread(S.pooled_values(r, metric), 3) + (f"; per period {_ci(per)}" if per else "")
         if got:
             return _ci(got)
         d = r.get(f"{level}_mean", {}).get(metric)
         return f"{_f(d.get('mean'))} ± {_f(d.get('std'))}" if d else "–"
 
     for m, r in results["models"].items():
-        coll, n = _seed_collisions(r)
+        coll, n = S.intra_collisions(r)
         lines.append(f"| {F.label(m)} | {cell(m, r, 'intra', 'spacing_rmspe')} | {cell(m, r, 'intra', 'speed_rmspe')} | "
                      f"{cell(m, r, 'inter', 'spacing_rmspe')} | {cell(m, r, 'inter', 'speed_rmspe')} | "
                      f"{coll}/{n} | {r['fit_seconds']:.0f} |")
     for f, r in (results.get("floors") or {}).items():
-        _, coll, n = _pooled_mse_collisions(list(r.get("intra", {}).values()))
+        _, coll, n = S.pooled_mse_collisions(list(r.get("intra", {}).values()))
         lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
     return "\n".join(lines)
 
 
-def _distinct_seeds(r: dict) -> list[dict]:
-    """The entry's per-seed results, a seed-free kind's (Loess: every seed holds the first seed's
-    models, the same checkpoints) once; without ``per_seed``, the entry itself as its one seed."""
-    per_seed = r.get("per_seed") or {"0": {"intra": r.get("intra", {}), "checkpoints": r.get("checkpoints", {})}}
-    out, seen = [], set()
-    for seed_result in per_seed.values():
-        key = json.dumps(seed_result.get("checkpoints") or {}, sort_keys=True)
-        if seed_result.get("checkpoints") and key in seen:
-            continue
-        seen.add(key)
-        out.append(seed_result)
-    return out
-
-
-def _seed_pooled(r: dict, metric: str) -> list:
-    """One pooled driver's validation ``metric``, one value per distinct seed."""
-    out = []
-    for seed_result in _distinct_seeds(r):
-        intra = list((seed_result.get("intra") or {}).values())
-        out.append(intra[0].get(metric) if len(intra) == 1 else None)
-    return out
-
-
-def _seed_collisions(r: dict) -> tuple[int, int]:
-    """Validation collisions and periods summed over every distinct seed."""
-    coll = periods = 0
-    for seed_result in _distinct_seeds(r):
-        _, k, n = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
-        coll, periods = coll + k, periods + n
-    return coll, periods
-
-
 def bounds_md(results: dict) -> str:
-    """Calibrated parameters that ended at a bound of their search box (IDM), one line each."""
+    """Calibrated parameters that ended at a bound of their search box (IDM), one line per driver
+    and parameter, over every seed's fit."""
     lines = []
     for m, r in results["models"].items():
-        for driver, diag in sorted((r.get("diagnostics") or {}).items()):
-            for b in diag.get("at_bounds", []):
-                lines.append(f"- {F.label(m)}, driver {driver}: {b['param']} = {b['value']:.4g} at its {b['bound']} "
-                             f"bound {b['limit']:g}")
+        if not r.get("diagnostics"):  # only the calibrations that check their bounds record any
+            continue
+        for driver, per_seed in S.at_bounds(r).items():
+            hits: dict[tuple[str, str], list[dict]] = {}
+            for seed_hits in per_seed:
+                for b in seed_hits:
+                    hits.setdefault((b["param"], b["bound"]), []).append(b)
+            for (param, bound), bs in hits.items():
+                if len(per_seed) == 1:
+                    lines.append(f"- {F.label(m)}, driver {driver}: {param} = {bs[0]['value']:.4g} at its {bound} "
+                                 f"bound {bs[0]['limit']:g}")
+                else:
+                    values = ", ".join(f"{b['value']:.4g}" for b in bs)
+                    lines.append(f"- {F.label(m)}, driver {driver}: {param} at its {bound} bound {bs[0]['limit']:g} "
+                                 f"in {len(bs)} of {len(per_seed)} seeds ({values})")
     if not lines:
         return ""
     return "\n".join(["Parameters the calibration left at a bound of their search box (within 1 % of the range by "
@@ -178,15 +159,14 @@ def bounds_md(results: dict) -> str:
                       "`model.upper`):", "", *lines])
 
 
-def _pooled_mse_collisions(intra: list[dict]) -> tuple[float | None, int, int]:
-    """Spacing MSE pooled over every validation sample of every driver, and the collisions and
-    periods summed over drivers, from one seed's per-driver validation scores."""
-    samples = [s.get("samples") for s in intra]
-    if intra and all(samples):
-        mse = sum(s["spacing_mse"] * n for s, n in zip(intra, samples)) / sum(samples)
-    else:
-        mse = intra[0].get("spacing_mse") if len(intra) == 1 else None
-    return mse, int(sum(s.get("collisions", 0) for s in intra)), int(sum(s.get("periods", 0) for s in intra))
+def collisions_md(results: dict) -> str:
+    """Validation periods that ended in a collision, intra- and inter-driver, over every seed."""
+    lines = ["Validation periods in which the simulated spacing reached 0, summed over every seed's models (a kind "
+             "without a seed, Loess, once).", "", "| Model | intra-driver | inter-driver |", "|---|---|---|"]
+    for m, r in results["models"].items():
+        intra, inter = S.intra_collisions(r), S.inter_collisions(r)
+        lines.append(f"| {F.label(m)} | {intra[0]}/{intra[1]} | {f'{inter[0]}/{inter[1]}' if inter else '–'} |")
+    return "\n".join(lines)
 
 
 def _spread(values: list, digits: int) -> str:
@@ -204,10 +184,10 @@ def real_data_md(results: dict) -> str:
     report, with FollowNet's published NGSIM numbers as a labelled reference."""
     rows, several = [], False
     for m, r in results["models"].items():
-        distinct = _distinct_seeds(r)
+        distinct = S.distinct_seeds(r)
         mses, per_ks, counts = [], [], []
         for seed_result in distinct:
-            mse, coll, periods = _pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
+            mse, coll, periods = S.pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
             mses.append(mse)
             per_ks.append(1000.0 * coll / periods if periods else None)
             counts.append(f"{coll}/{periods}")
@@ -317,21 +297,28 @@ def selection_md(results: dict) -> str:
     validation error of the episode each rule picks, mean over drivers and then over seeds; the
     paper's rule, which looks at the validation periods, in a table of its own."""
     rows: dict[bool, list[str]] = {False: [], True: []}  # by: does the rule look at validation data?
+    pooled = False
     for m, r in results["models"].items():
         seeds = r.get("per_seed") or {"-": {"selection": r.get("selection")}}
         per_seed = [v.get("selection") or {} for v in seeds.values()]
         for rule in dict.fromkeys(rule for sel in per_seed for rule in sel):
             vals = [sel[rule] for sel in per_seed if rule in sel]
             episode = float(np.mean([v["episode"] for v in vals]))
-            ci = {k: _rule_ci(vals, k) for k in ("spacing_rmspe", "speed_rmspe")}
+            one_driver = len({d for v in vals for d in (v.get("drivers") or {})}) == 1
+            pooled |= one_driver
+            # one driver: no interval over drivers; the seeds' spread instead
+            cells = [_spread([v[k] for v in vals], 3) if one_driver else _ci(_rule_ci(vals, k))
+                     for k in ("spacing_rmspe", "speed_rmspe")]
             kept = " (kept)" if vals[0].get("kept") else ""
             rows[rule == "paper"].append(
-                f"| {F.label(m)} | {rule}{kept} | {RULE_NOTES.get(rule, '')} | {_ci(ci['spacing_rmspe'])} | "
-                f"{_ci(ci['speed_rmspe'])} | {_f(episode, 1)} | {len(vals)} |")
+                f"| {F.label(m)} | {rule}{kept} | {RULE_NOTES.get(rule, '')} | {cells[0]} | "
+                f"{cells[1]} | {_f(episode, 1)} | {len(vals)} |")
     if not rows[False] and not rows[True]:
         return "_No DDPG selection data._"
     holdout = results.get("selection_holdout")
     share = f"{holdout:.0%} of" if holdout is not None else "a slice of"
+    spread = ("the pooled driver's; with several seeds, the mean over the seeds [lowest, highest seed]" if pooled
+              else "mean [95 % bootstrap CI] over drivers, each averaged over the seeds")
     head = ["| Model | selection rule | chooses by validation data? | intra spacing RMSPE | intra speed RMSPE | "
             "mean episode kept | seeds |", "|---|---|---|---|---|---|---|"]
     return "\n".join([
@@ -339,7 +326,7 @@ def selection_md(results: dict) -> str:
         f"several GA runs) chooses on the same held-out slice: the last {share} each driver's calibration periods, "
         "not trained on; the validation periods never influence these choices. The headline, Figures 7 and 9, "
         "Table 4 and the adaptivity experiment use the DDPG episode the kept rule picks. Rows: the validation "
-        "error (mean [95 % bootstrap CI] over drivers, each averaged over the seeds) of the episode each rule picks, all from the same training "
+        f"error ({spread}) of the episode each rule picks, all from the same training "
         "runs; `calibration` is the in-sample training error.", "", *head, *rows[False], "",
         "### The paper's selection rule: looks at the validation data", "",
         "The episode with the smallest calibration + validation spacing RMSPE, as printed: the validation "
@@ -511,11 +498,7 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         lines += [f"![Figure 10]({figs['fig10']})", ""]
     else:
         lines += ["_Not run: needs the DDPGvRT models and at least three drivers._", ""]
-    lines += ["## Collisions", "", "| Model | intra-driver | inter-driver |", "|---|---|---|"]
-    for m, r in results["models"].items():
-        c = r["collisions"]
-        inter = f"{c['inter']}/{c['inter_periods']}" if "inter" in c else "–"
-        lines.append(f"| {F.label(m)} | {c['validation']}/{c['validation_periods']} | {inter} |")
+    lines += ["## Collisions", "", collisions_md(results)]
     lines += ["", "## Wall time per stage", ""]
     timings, every = results.get("timings") or {}, results.get("timings_all_invocations")
     if every and every["invocations"] > 1:

@@ -1,0 +1,91 @@
+"""One model's results over its seeds, as the report's tables and figures read them.
+
+``results["models"][m]["per_seed"]`` holds each seed's scores and checkpoints
+(:data:`carfollow.reproduce.PER_SEED_KEYS`). A kind without a seed (Loess) holds the first seed's
+checkpoints under every seed: the same fit, counted once. Results without ``per_seed`` (written by
+a single-seed run) are their own one seed.
+"""
+
+from __future__ import annotations
+
+import json
+
+from ..models import load_checkpoint
+
+
+def distinct_seeds(r: dict) -> list[dict]:
+    """The entry's per-seed results, each distinct fit once (same checkpoints = same fit)."""
+    per_seed = r.get("per_seed") or {"0": {key: r[key] for key in ("intra", "checkpoints", "inter") if key in r}}
+    out, seen = [], set()
+    for seed_result in per_seed.values():
+        key = json.dumps(seed_result.get("checkpoints") or {}, sort_keys=True)
+        if seed_result.get("checkpoints") and key in seen:
+            continue
+        seen.add(key)
+        out.append(seed_result)
+    return out
+
+
+def pooled_mse_collisions(intra: list[dict]) -> tuple[float | None, int, int]:
+    """Spacing MSE pooled over every validation sample of every driver, and the collisions and
+    periods summed over drivers, from one seed's per-driver validation scores."""
+    samples = [s.get("samples") for s in intra]
+    if intra and all(samples):
+        mse = sum(s["spacing_mse"] * n for s, n in zip(intra, samples)) / sum(samples)
+    else:
+        mse = intra[0].get("spacing_mse") if len(intra) == 1 else None
+    return mse, int(sum(s.get("collisions", 0) for s in intra)), int(sum(s.get("periods", 0) for s in intra))
+
+
+def pooled_values(r: dict, metric: str) -> list:
+    """One pooled driver's validation ``metric``, one value per distinct seed (None where the
+    seed holds other than one driver)."""
+    out = []
+    for seed_result in distinct_seeds(r):
+        intra = list((seed_result.get("intra") or {}).values())
+        out.append(intra[0].get(metric) if len(intra) == 1 else None)
+    return out
+
+
+def intra_collisions(r: dict) -> tuple[int, int]:
+    """Intra-driver validation collisions and periods summed over every distinct seed."""
+    coll = periods = 0
+    for seed_result in distinct_seeds(r):
+        _, k, n = pooled_mse_collisions(list((seed_result.get("intra") or {}).values()))
+        coll, periods = coll + k, periods + n
+    return coll, periods
+
+
+def inter_collisions(r: dict) -> tuple[int, int] | None:
+    """Inter-driver collisions (off the diagonal) and periods summed over every distinct seed, or
+    None without inter-driver validation. Every seed drives the same periods, so a seed's period
+    count is the one ``collisions["inter_periods"]`` records."""
+    per_seed_periods = (r.get("collisions") or {}).get("inter_periods")
+    if per_seed_periods is None:
+        return None
+    coll = periods = 0
+    for seed_result in distinct_seeds(r):
+        matrix = (seed_result.get("inter") or {}).get("collisions")
+        if matrix is None:
+            continue
+        coll += sum(int(v) for i, row in enumerate(matrix) for j, v in enumerate(row) if i != j)
+        periods += int(per_seed_periods)
+    return coll, periods
+
+
+def at_bounds(r: dict) -> dict[str, list[list[dict]]]:
+    """Per driver, each distinct seed's parameters that ended at a bound (IDM's ``diagnostics``),
+    read from the seed's checkpoint (a seed whose checkpoint is gone is left out); without any
+    checkpoint at hand, the entry's own ``diagnostics`` (the first seed's) as its one seed."""
+    out: dict[str, list[list[dict]]] = {}
+    for seed_result in distinct_seeds(r):
+        for driver, path in sorted((seed_result.get("checkpoints") or {}).items()):
+            try:
+                diag = load_checkpoint(path).get("diagnostics") or {}
+            except FileNotFoundError:
+                continue
+            out.setdefault(driver, []).append(diag.get("at_bounds", []))
+    if not out:
+        for driver, diag in sorted((r.get("diagnostics") or {}).items()):
+            out[driver] = [diag.get("at_bounds", [])]
+    return out

@@ -1,0 +1,84 @@
+"""The report reads every seed, not the first: the IDM-at-bound list, the selection table and
+Figure 7 on pooled data, and the collisions table (each was seed 0's alone on the NGSIM I-80 run)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from carfollow.models.checkpoint import save_checkpoint
+from carfollow.report import seeds as S
+from carfollow.report.figures import _seed_range, fig7_errors
+from carfollow.report.writer import bounds_md, collisions_md, selection_md
+
+
+def _idm(tmp_path, name, v0, beta):
+    hits = [{"param": "v0", "value": v0, "bound": "upper", "limit": 41.7}] if v0 > 41.2 else []
+    hits += [{"param": "beta", "value": beta, "bound": "upper", "limit": 10.0}] if beta > 9.9 else []
+    state = {"params": torch.tensor([[v0, 1.5, 1.0, 1.0, beta, 2.0]], dtype=torch.float64)}
+    return str(save_checkpoint(tmp_path / f"{name}.pt", "idm", state, diagnostics={"at_bounds": hits}))
+
+
+def test_the_bounds_list_names_every_seed_that_hit_a_bound(tmp_path):
+    per_seed = {str(k): {"checkpoints": {"pooled": _idm(tmp_path, f"s{k}", v0, beta)}}
+                for k, (v0, beta) in enumerate([(41.67, 9.98), (41.69, 4.0), (30.0, 9.95)])}
+    first = per_seed["0"]["checkpoints"]["pooled"]
+    entry = {"diagnostics": {"pooled": {"at_bounds": [{"param": "v0", "value": 41.67, "bound": "upper",
+                                                        "limit": 41.7}]}}, "per_seed": per_seed,
+             "checkpoints": {"pooled": first}}
+    text = bounds_md({"models": {"idm": entry}})
+    assert "- IDM, driver pooled: v0 at its upper bound 41.7 in 2 of 3 seeds (41.67, 41.69)" in text
+    assert "- IDM, driver pooled: beta at its upper bound 10 in 2 of 3 seeds (9.98, 9.95)" in text
+    # a seed whose checkpoint is gone is left out of the count, not replaced by seed 0's diagnostics
+    (tmp_path / "s2.pt").unlink()
+    text = bounds_md({"models": {"idm": entry}})
+    assert "v0 at its upper bound 41.7 in 2 of 2 seeds" in text and "beta at its upper bound 10 in 1 of 2 seeds" in text
+    # kinds that check no bounds record no diagnostics, and no checkpoint of theirs is read
+    assert bounds_md({"models": {"ddpg_v": {"diagnostics": {}, "per_seed": {"0": {"checkpoints": {"x": "nowhere.pt"}}}}}}) == ""
+
+
+def _selection(v, episode):
+    return {"honest": {"spacing_rmspe": v, "speed_rmspe": v / 4, "episode": episode, "kept": True,
+                       "drivers": {"pooled": {"episode": episode, "spacing_rmspe": v, "speed_rmspe": v / 4}}}}
+
+
+def test_the_selection_table_of_a_pooled_driver_shows_the_seeds_spread_not_an_empty_interval():
+    entry = {"per_seed": {str(k): {"selection": _selection(v, ep)} for k, (v, ep) in
+                          enumerate([(0.47, 44), (0.40, 30), (0.45, 48)])}}
+    table = selection_md({"models": {"ddpg_v": entry}, "selection_holdout": 0.15})
+    row = next(line for line in table.splitlines() if line.startswith("| DDPGv | honest"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[3] == f"{np.mean([0.47, 0.40, 0.45]):.3f} [0.400, 0.470]"
+    assert cells[4] == f"{np.mean([0.47, 0.40, 0.45]) / 4:.3f} [0.100, 0.117]"
+    assert (cells[5], cells[6]) == ("40.7", "3")
+    assert "[–, –]" not in table and "lowest, highest seed" in table
+
+
+def test_the_collisions_table_sums_every_seed_intra_and_inter():
+    def seed(intra_coll, inter, ckpt):
+        return {"intra": {"a": {"collisions": intra_coll, "periods": 5}, "b": {"collisions": 0, "periods": 5}},
+                "inter": {"collisions": inter}, "checkpoints": {"a": ckpt + "a", "b": ckpt + "b"}}
+
+    m1, m2 = [[9, 1], [2, 9]], [[9, 0], [3, 9]]  # the diagonal is intra-driver: not counted
+    entry = {"collisions": {"validation": 1, "validation_periods": 10, "inter": 3, "inter_periods": 10},
+             "per_seed": {"0": seed(1, m1, "x"), "1": seed(2, m2, "y")}}
+    loess = {**entry, "per_seed": {"0": seed(1, m1, "z"), "1": seed(1, m1, "z")}}  # same fit under both seeds
+    table = collisions_md({"models": {"idm": entry, "loess": loess, "nna": {"intra": {"a": {"collisions": 1, "periods": 5}}}}})
+    assert "| IDM | 3/20 | 6/20 |" in table
+    assert "| Loess | 1/10 | 3/10 |" in table
+    assert "| NNa | 1/5 | – |" in table  # one seed without per_seed, no inter-driver validation
+    assert S.inter_collisions({"collisions": {"validation": 0}}) is None
+
+
+def test_figure_7_of_a_pooled_driver_draws_the_seeds_range(tmp_path):
+    def seed(v):
+        return {"intra": {"pooled": {"spacing_rmspe": v, "speed_rmspe": v / 4}}, "checkpoints": {}}
+
+    models = {"ddpg_s": {"per_seed": {"0": seed(4.441), "1": seed(0.400), "2": seed(0.439)}},
+              "idm": {"per_seed": {"0": seed(0.361), "1": seed(0.362), "2": seed(0.360)}}}
+    assert _seed_range(models["ddpg_s"], "spacing_rmspe") == (np.mean([4.441, 0.400, 0.439]), 0.400, 4.441)
+    assert _seed_range(models["idm"], "speed_rmspe") == (np.mean([0.361, 0.362, 0.360]) / 4, 0.360 / 4, 0.362 / 4)
+    results = {"models": models, "comparison": {"unit": "period", "seeds": ["0", "1", "2"], "ci": {"idm": {}}},
+               "floors": {"zero_acceleration": {"label": "Zero acc.", **seed(0.643)}}}
+    path = fig7_errors(results, tmp_path / "fig7.png")
+    assert path.stat().st_size > 10_000
