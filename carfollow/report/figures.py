@@ -38,9 +38,7 @@ FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"
 
 def _seed_range(r: dict, metric: str) -> tuple[float, float, float]:
     """A pooled driver's value over its seeds: mean, lowest, highest."""
-    vals = np.array([v for v in S.pooled_values(r, metric) if v is not None], dtype=float)
-    vals = vals[np.isfinite(vals)]
-    return (float(vals.mean()), float(vals.min()), float(vals.max())) if len(vals) else (np.nan,) * 3
+    return S.spread(S.pooled_values(r, metric)) or (np.nan,) * 3
 
 
 def fig7_errors(results: dict, path: Path) -> Path:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from ..models import load_checkpoint
 
 
@@ -66,11 +68,17 @@ def inter_collisions(r: dict) -> tuple[int, int] | None:
     coll = periods = 0
     for seed_result in distinct_seeds(r):
         matrix = (seed_result.get("inter") or {}).get("collisions")
-        if matrix is None:
-            continue
-        coll += sum(int(v) for i, row in enumerate(matrix) for j, v in enumerate(row) if i != j)
-        periods += int(per_seed_periods)
+        if matrix is not None:
+            matrix = np.asarray(matrix)
+            coll, periods = coll + int(matrix.sum() - np.trace(matrix)), periods + int(per_seed_periods)
     return coll, periods
+
+
+def spread(values: list) -> tuple[float, float, float] | None:
+    """Mean, lowest and highest of the finite values (one per seed), or None without any."""
+    vals = np.array([v for v in values if v is not None], dtype=float)
+    vals = vals[np.isfinite(vals)]
+    return (float(vals.mean()), float(vals.min()), float(vals.max())) if len(vals) else None
 
 
 def at_bounds(r: dict) -> dict[str, list[list[dict]]]:

@@ -171,12 +171,11 @@ def collisions_md(results: dict) -> str:
 
 def _spread(values: list, digits: int) -> str:
     """One value, or the mean over seeds with the lowest and highest seed."""
-    vals = [v for v in values if v is not None and np.isfinite(v)]
-    if not vals:
+    got = S.spread(values)
+    if got is None:
         return "–"
-    if len(values) == 1:
-        return _f(vals[0], digits)
-    return f"{_f(float(np.mean(vals)), digits)} [{_f(min(vals), digits)}, {_f(max(vals), digits)}]"
+    mean, low, high = got
+    return _f(mean, digits) if len(values) == 1 else f"{_f(mean, digits)} [{_f(low, digits)}, {_f(high, digits)}]"
 
 
 def real_data_md(results: dict) -> str:
