@@ -8,7 +8,7 @@ import torch
 
 from carfollow.models.checkpoint import save_checkpoint
 from carfollow.report import seeds as S
-from carfollow.report.figures import _seed_range, fig7_errors
+from carfollow.report.figures import _seed_range, fig7_errors, floor_label
 from carfollow.report.writer import bounds_md, collisions_md, selection_md
 
 
@@ -79,6 +79,14 @@ def test_figure_7_of_a_pooled_driver_draws_the_seeds_range(tmp_path):
     assert _seed_range(models["ddpg_s"], "spacing_rmspe") == (np.mean([4.441, 0.400, 0.439]), 0.400, 4.441)
     assert _seed_range(models["idm"], "speed_rmspe") == (np.mean([0.361, 0.362, 0.360]) / 4, 0.360 / 4, 0.362 / 4)
     results = {"models": models, "comparison": {"unit": "period", "seeds": ["0", "1", "2"], "ci": {"idm": {}}},
-               "floors": {"zero_acceleration": {"label": "Zero acc.", **seed(0.643)}}}
+               "floors": {"zero_acceleration": {"label": "Zero acc.", **seed(2.122)}}}
     path = fig7_errors(results, tmp_path / "fig7.png")
     assert path.stat().st_size > 10_000
+
+
+def test_figure_7_names_a_reference_row_that_lies_off_its_axis():
+    # the axis is capped at the models' range; zero acceleration (RMSPE 2.1 on TransFollower,
+    # 13.7 on I-80) used to vanish from the spacing panel without a word
+    assert floor_label("Zero acc.", 2.122, pooled=True) == "Zero acc. 2.122 (off scale)"
+    assert floor_label("Zero acc.", 0.292, pooled=True) == "Zero acc. 0.292"
+    assert floor_label("Oracle", 0.1, pooled=False) == "Oracle (intra) 0.100"

@@ -41,6 +41,12 @@ def _seed_range(r: dict, metric: str) -> tuple[float, float, float]:
     return S.spread(S.pooled_values(r, metric)) or (np.nan,) * 3
 
 
+def floor_label(name: str, mean: float, pooled: bool) -> str:
+    """Legend text of a reference row in Figure 7; a value above RMSPE 1 is off the axis, which
+    is capped at the models' range, so the legend says so instead of the line vanishing unnamed."""
+    return f"{name}{'' if pooled else ' (intra)'} {mean:.3f}" + (" (off scale)" if mean > 1.0 else "")
+
+
 def fig7_errors(results: dict, path: Path) -> Path:
     """Mean and 95 % bootstrap interval over drivers of intra- and inter-driver validation errors,
     with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines. On
@@ -71,10 +77,15 @@ def fig7_errors(results: dict, path: Path) -> Path:
                 mean = _seed_range(r, metric)[0]
             else:
                 mean = _interval(results, f, "intra", metric)[0] if with_ci else r["intra_mean"][metric]["mean"]
-            if np.isfinite(mean) and mean <= 1.0:  # zero acceleration drifts far off the scale of the models
-                color, ls = FLOOR_STYLE.get(f, ("black", "--"))
-                ax.axhline(mean, color=color, ls=ls, lw=1.2, label=f"{r['label']}{'' if pooled else ' (intra)'} {mean:.3f}")
+            if not np.isfinite(mean):
+                continue
+            color, ls = FLOOR_STYLE.get(f, ("black", "--"))
+            text = floor_label(r["label"], mean, pooled)
+            if mean <= 1.0:
+                ax.axhline(mean, color=color, ls=ls, lw=1.2, label=text)
                 floor_tops.append(mean)
+            else:  # zero acceleration drifts far off the models' scale: named in the legend, not drawn
+                ax.plot([], [], color=color, ls=ls, lw=1.2, label=text)
         # A diverged model (RMSPE >> 1) would flatten every other bar: cap the axis at the
         # sensible models' range and print the value of any bar that leaves it.
         sane = np.concatenate([h for _, _, h in tops] + [np.array(floor_tops)])
