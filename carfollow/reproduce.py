@@ -45,7 +45,7 @@ from .experiments.comparison import comparison_stage
 from .experiments.floors import floors_stage
 from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_atomic
 from .models import get_kind
-from .models.checkpoint import fingerprint
+from .models.checkpoint import fingerprint, fit_key
 from .runtime import prepare_process
 from .train import CONF_DIR, job_fingerprint
 
@@ -148,7 +148,7 @@ def _natural(s: str):
 def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str]) -> dict:
     """Per model and seed: intra-driver scores (from the jobs), inter-driver matrices, Table 4,
     DDPG selection rules. The model's top-level keys are its first seed's; ``per_seed`` holds
-    every seed's (``{"<seed>": {intra, calibration, checkpoints, inter, selection}}``)."""
+    every seed's (``{"<seed>": {intra, calibration, checkpoints, diagnostics, inter, selection}}``)."""
     cache = out / "stages"
     cache.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -156,7 +156,7 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     for model, entry in fitted.items():
         per_seed, by_checkpoints = {}, {}
         for seed, one in entry["per_seed"].items():
-            key = json.dumps(one["checkpoints"], sort_keys=True)
+            key = fit_key(one["checkpoints"])
             if key not in by_checkpoints:  # a seed-free fit serves every seed: scored once
                 name = f"inter-{model}.npz" if not per_seed else f"inter-{model}-seed-{seed}.npz"
                 by_checkpoints[key] = _validate_one(ds, entry["kind"], one, cache / name, styles, inputs)
@@ -169,7 +169,7 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
 
 
 #: What ``results["models"][m]["per_seed"][seed]`` holds (the contract the report's intervals read).
-PER_SEED_KEYS = ("intra", "calibration", "checkpoints", "inter", "selection")
+PER_SEED_KEYS = ("intra", "calibration", "checkpoints", "diagnostics", "inter", "selection")
 
 
 def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[str, str], inputs: str) -> dict:

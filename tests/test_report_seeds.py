@@ -4,36 +4,32 @@ Figure 7 on pooled data, and the collisions table (each was seed 0's alone on th
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from carfollow.models.checkpoint import save_checkpoint
 from carfollow.report import seeds as S
 from carfollow.report.figures import _seed_range, fig7_errors, floor_label
 from carfollow.report.writer import bounds_md, collisions_md, selection_md
 
 
-def _idm(tmp_path, name, v0, beta):
+def _idm(name, v0, beta):
+    """One IDM seed's entry in ``per_seed``, as validate_stage writes it."""
     hits = [{"param": "v0", "value": v0, "bound": "upper", "limit": 41.7}] if v0 > 41.2 else []
     hits += [{"param": "beta", "value": beta, "bound": "upper", "limit": 10.0}] if beta > 9.9 else []
-    state = {"params": torch.tensor([[v0, 1.5, 1.0, 1.0, beta, 2.0]], dtype=torch.float64)}
-    return str(save_checkpoint(tmp_path / f"{name}.pt", "idm", state, diagnostics={"at_bounds": hits}))
+    return {"checkpoints": {"pooled": f"{name}.pt"}, "diagnostics": {"pooled": {"at_bounds": hits}}}
 
 
-def test_the_bounds_list_names_every_seed_that_hit_a_bound(tmp_path):
-    per_seed = {str(k): {"checkpoints": {"pooled": _idm(tmp_path, f"s{k}", v0, beta)}}
+def test_the_bounds_list_names_every_seed_that_hit_a_bound():
+    per_seed = {str(k): _idm(f"s{k}", v0, beta)
                 for k, (v0, beta) in enumerate([(41.67, 9.98), (41.69, 4.0), (30.0, 9.95)])}
-    first = per_seed["0"]["checkpoints"]["pooled"]
-    entry = {"diagnostics": {"pooled": {"at_bounds": [{"param": "v0", "value": 41.67, "bound": "upper",
-                                                        "limit": 41.7}]}}, "per_seed": per_seed,
-             "checkpoints": {"pooled": first}}
+    entry = {"diagnostics": per_seed["0"]["diagnostics"], "per_seed": per_seed,
+             "checkpoints": per_seed["0"]["checkpoints"]}
     text = bounds_md({"models": {"idm": entry}})
     assert "- IDM, driver pooled: v0 at its upper bound 41.7 in 2 of 3 seeds (41.67, 41.69)" in text
     assert "- IDM, driver pooled: beta at its upper bound 10 in 2 of 3 seeds (9.98, 9.95)" in text
-    # a seed whose checkpoint is gone is left out of the count, not replaced by seed 0's diagnostics
-    (tmp_path / "s2.pt").unlink()
+    # a seed that recorded no diagnostics is left out of the count, not replaced by seed 0's
+    del per_seed["2"]["diagnostics"]
     text = bounds_md({"models": {"idm": entry}})
     assert "v0 at its upper bound 41.7 in 2 of 2 seeds" in text and "beta at its upper bound 10 in 1 of 2 seeds" in text
-    # kinds that check no bounds record no diagnostics, and no checkpoint of theirs is read
+    # kinds that check no bounds record no diagnostics
     assert bounds_md({"models": {"ddpg_v": {"diagnostics": {}, "per_seed": {"0": {"checkpoints": {"x": "nowhere.pt"}}}}}}) == ""
 
 
@@ -90,3 +86,26 @@ def test_figure_7_names_a_reference_row_that_lies_off_its_axis():
     assert floor_label("Zero acc.", 2.122, pooled=True) == "Zero acc. 2.122 (off scale)"
     assert floor_label("Zero acc.", 0.292, pooled=True) == "Zero acc. 0.292"
     assert floor_label("Oracle", 0.1, pooled=False) == "Oracle (intra) 0.100"
+
+
+def test_validate_stage_keeps_each_seeds_diagnostics_for_the_bounds_list(tmp_path):
+    # the contract the bounds list reads: every seed's calibration diagnostics in per_seed
+    from carfollow.data.dataset import Dataset
+    from carfollow.reproduce import validate_stage
+
+    from .test_idm import known_idm_periods
+
+    ds = Dataset(known_idm_periods(n_periods=2, driver="pooled"))
+    score = {"spacing_rmspe": 0.2, "speed_rmspe": 0.05, "collisions": 0, "periods": 1}
+
+    def seed(k, v0):
+        hits = [{"param": "v0", "value": v0, "bound": "upper", "limit": 41.7}] if v0 > 41.2 else []
+        return {"drivers": {"pooled": {"validation": score, "calibration": score}},
+                "checkpoints": {"pooled": f"s{k}.pt"}, "diagnostics": {"pooled": {"at_bounds": hits}}}
+
+    fitted = {"idm": {"kind": "idm", "fit_seconds": 1.0,
+                      "per_seed": {str(k): seed(k, v0) for k, v0 in enumerate([30.0, 41.69, 41.68])}}}
+    models = validate_stage(ds, fitted, tmp_path, {"pooled": "conservative"})
+    assert [models["idm"]["per_seed"][s]["diagnostics"] for s in "012"] == \
+        [fitted["idm"]["per_seed"][s]["diagnostics"] for s in "012"]
+    assert "v0 at its upper bound 41.7 in 2 of 3 seeds (41.69, 41.68)" in bounds_md({"models": models})

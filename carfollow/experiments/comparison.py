@@ -26,6 +26,7 @@ import numpy as np
 from ..data.dataset import Dataset, PeriodBatch
 from ..models import load_policy
 from ..report import uncertainty as U
+from ..report.seeds import per_seed
 from ..sim.metrics import evaluate
 from ..sim.simulator import simulate
 
@@ -33,13 +34,6 @@ log = logging.getLogger(__name__)
 
 REFERENCE = "ddpg_vrt"
 KEYS = ("intra_spacing_rmspe", "intra_speed_rmspe", "inter_spacing_rmspe", "inter_speed_rmspe")
-
-
-def per_seed(res: dict) -> dict[str, dict]:
-    """A model's per-seed entries; a run without ``per_seed`` is its one seed's top-level entries."""
-    if res.get("per_seed"):
-        return res["per_seed"]
-    return {"0": {"intra": res.get("intra", {}), "checkpoints": res.get("checkpoints", {}), "inter": res.get("inter")}}
 
 
 def _inter_rows(inter: dict | None, metric: str) -> dict[str, float]:

@@ -9,6 +9,7 @@ leaves a truncated checkpoint behind.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -83,3 +84,9 @@ def fingerprint(paths: Iterable[str | Path]) -> str:
         h.update(Path(path).read_bytes())
         h.update(b"\0")
     return h.hexdigest()
+
+
+def fit_key(checkpoints: dict[str, str]) -> str:
+    """One string per fit: seeds whose per-driver checkpoints are the same files hold the same fit
+    (a seed-free kind, Loess, serves every seed with the first seed's models)."""
+    return json.dumps(checkpoints, sort_keys=True)

@@ -33,6 +33,9 @@ def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float
     return m, max(m - sd, 0.0), m + sd
 
 
+#: Figure 7's axis stops at the errors of the models up to this RMSPE (a diverged model, or zero
+#: acceleration, would flatten every other bar); values above it are printed or named instead.
+SANE_RMSPE = 1.0
 FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero_acceleration": ("grey", "-.")}
 
 
@@ -42,9 +45,9 @@ def _seed_range(r: dict, metric: str) -> tuple[float, float, float]:
 
 
 def floor_label(name: str, mean: float, pooled: bool) -> str:
-    """Legend text of a reference row in Figure 7; a value above RMSPE 1 is off the axis, which
-    is capped at the models' range, so the legend says so instead of the line vanishing unnamed."""
-    return f"{name}{'' if pooled else ' (intra)'} {mean:.3f}" + (" (off scale)" if mean > 1.0 else "")
+    """Legend text of a reference row in Figure 7; a value above ``SANE_RMSPE`` is off the axis,
+    so the legend says so instead of the line vanishing unnamed."""
+    return f"{name}{'' if pooled else ' (intra)'} {mean:.3f}" + (" (off scale)" if mean > SANE_RMSPE else "")
 
 
 def fig7_errors(results: dict, path: Path) -> Path:
@@ -81,15 +84,14 @@ def fig7_errors(results: dict, path: Path) -> Path:
                 continue
             color, ls = FLOOR_STYLE.get(f, ("black", "--"))
             text = floor_label(r["label"], mean, pooled)
-            if mean <= 1.0:
+            if mean <= SANE_RMSPE:
                 ax.axhline(mean, color=color, ls=ls, lw=1.2, label=text)
                 floor_tops.append(mean)
             else:  # zero acceleration drifts far off the models' scale: named in the legend, not drawn
                 ax.plot([], [], color=color, ls=ls, lw=1.2, label=text)
-        # A diverged model (RMSPE >> 1) would flatten every other bar: cap the axis at the
-        # sensible models' range and print the value of any bar that leaves it.
+        # print the value of any bar that leaves the capped axis
         sane = np.concatenate([h for _, _, h in tops] + [np.array(floor_tops)])
-        sane = sane[np.isfinite(sane) & (sane <= 1.0)]
+        sane = sane[np.isfinite(sane) & (sane <= SANE_RMSPE)]
         top = 1.15 * (sane.max() if len(sane) else 1.0)
         ax.set_ylim(0, top)
         for pos, means, _ in tops:

@@ -1,26 +1,31 @@
 """One model's results over its seeds, as the report's tables and figures read them.
 
-``results["models"][m]["per_seed"]`` holds each seed's scores and checkpoints
-(:data:`carfollow.reproduce.PER_SEED_KEYS`). A kind without a seed (Loess) holds the first seed's
+``results["models"][m]["per_seed"]`` holds each seed's scores, checkpoints and calibration
+diagnostics (:data:`carfollow.reproduce.PER_SEED_KEYS`). A kind without a seed (Loess) holds the first seed's
 checkpoints under every seed: the same fit, counted once. Results without ``per_seed`` (written by
 a single-seed run) are their own one seed.
 """
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
-from ..models import load_checkpoint
+from ..models.checkpoint import fit_key
+
+
+def per_seed(res: dict) -> dict[str, dict]:
+    """A model's per-seed entries; a run without ``per_seed`` is its one seed's top-level entries."""
+    if res.get("per_seed"):
+        return res["per_seed"]
+    one = {"intra": res.get("intra", {}), "checkpoints": res.get("checkpoints", {}), "inter": res.get("inter")}
+    return {"0": {**one, "diagnostics": res["diagnostics"]} if "diagnostics" in res else one}
 
 
 def distinct_seeds(r: dict) -> list[dict]:
     """The entry's per-seed results, each distinct fit once (same checkpoints = same fit)."""
-    per_seed = r.get("per_seed") or {"0": {key: r[key] for key in ("intra", "checkpoints", "inter") if key in r}}
     out, seen = [], set()
-    for seed_result in per_seed.values():
-        key = json.dumps(seed_result.get("checkpoints") or {}, sort_keys=True)
+    for seed_result in per_seed(r).values():
+        key = fit_key(seed_result.get("checkpoints") or {})
         if seed_result.get("checkpoints") and key in seen:
             continue
         seen.add(key)
@@ -82,18 +87,10 @@ def spread(values: list) -> tuple[float, float, float] | None:
 
 
 def at_bounds(r: dict) -> dict[str, list[list[dict]]]:
-    """Per driver, each distinct seed's parameters that ended at a bound (IDM's ``diagnostics``),
-    read from the seed's checkpoint (a seed whose checkpoint is gone is left out); without any
-    checkpoint at hand, the entry's own ``diagnostics`` (the first seed's) as its one seed."""
+    """Per driver, each distinct seed's parameters that ended at a bound (IDM's ``diagnostics``);
+    a seed that recorded no diagnostics for the driver is left out of the count."""
     out: dict[str, list[list[dict]]] = {}
     for seed_result in distinct_seeds(r):
-        for driver, path in sorted((seed_result.get("checkpoints") or {}).items()):
-            try:
-                diag = load_checkpoint(path).get("diagnostics") or {}
-            except FileNotFoundError:
-                continue
+        for driver, diag in sorted((seed_result.get("diagnostics") or {}).items()):
             out.setdefault(driver, []).append(diag.get("at_bounds", []))
-    if not out:
-        for driver, diag in sorted((r.get("diagnostics") or {}).items()):
-            out[driver] = [diag.get("at_bounds", [])]
     return out

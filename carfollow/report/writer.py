@@ -137,8 +137,6 @@ def bounds_md(results: dict) -> str:
     and parameter, over every seed's fit."""
     lines = []
     for m, r in results["models"].items():
-        if not r.get("diagnostics"):  # only the calibrations that check their bounds record any
-            continue
         for driver, per_seed in S.at_bounds(r).items():
             hits: dict[tuple[str, str], list[dict]] = {}
             for seed_hits in per_seed:
