@@ -75,10 +75,12 @@ class DataConfig:
     episode, for periods about as long as the paper's. NGSIM I-80 sets 25, because its pairs are
     about three times as long as a paper-like period, so that an episode holds about as many steps
     as the paper's (docs/deviations.md item 30)."""
-    allow_pickle: bool = True
+    allow_pickle: bool = False
     """Read ``.npy`` event files that hold pickled objects (object arrays of events, dicts of
-    arrays; e.g. the TransFollower files). Unpickling can run code from the file: only for files
-    you trust (each one is logged); false refuses them with an error naming the file."""
+    arrays; e.g. the TransFollower files). Unpickling can run code from the file (CVE-2019-6446;
+    numpy's own default is false), so such files are refused with an error naming the file unless
+    this opts in, for files you trust (each one is then logged). ``data=ngsim_transfollower``
+    opts in for the shared TransFollower files."""
 
 
 @dataclass

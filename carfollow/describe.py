@@ -50,9 +50,11 @@ ROWS = (
 
 
 def describe(path: str | Path, format: str = "auto", stop_speed: float = stats.STOP_SPEED,
-             min_speed_time_gap: float = stats.MIN_SPEED_TIME_GAP, random_state: int = 0) -> dict:
-    """``(result, dataset, styles)``: ``result`` is everything the CLI prints, as a JSON-ready dict."""
-    ds = load_dataset(path, format=format)
+             min_speed_time_gap: float = stats.MIN_SPEED_TIME_GAP, random_state: int = 0,
+             allow_pickle: bool = False) -> dict:
+    """``(result, dataset, styles)``: ``result`` is everything the CLI prints, as a JSON-ready dict.
+    ``allow_pickle``: read ``.npy`` files of pickled objects (only files you trust)."""
+    ds = load_dataset(path, format=format, allow_pickle=allow_pickle)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", stats.StyleWarning)
         styles = stats.kmeans_styles(ds, random_state=random_state)
@@ -138,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", help="dataset file or folder")
     p.add_argument("--format", default="auto", choices=("auto",) + FORMATS)
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--allow-pickle", action="store_true",
+                   help="read .npy event files of pickled objects (e.g. the TransFollower files); unpickling can "
+                        "run code from the file: only for files you trust")
     p.add_argument("--figure", metavar="OUT.png", help="also write Figure 3 (speed vs gap / time gap)")
     p.add_argument("--force", action="store_true", help="overwrite the --figure file if it exists")
     p.add_argument("--stop-speed", type=float, default=stats.STOP_SPEED,
@@ -156,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {args.figure} exists; pass --force to overwrite it, or name another file", file=sys.stderr)
         return 2
     try:
-        result, ds, styles = describe(args.path, args.format, args.stop_speed, args.min_speed_time_gap)
+        result, ds, styles = describe(args.path, args.format, args.stop_speed, args.min_speed_time_gap,
+                                      allow_pickle=args.allow_pickle)
     except (FileNotFoundError, DataError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

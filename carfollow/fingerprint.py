@@ -25,6 +25,7 @@ from pathlib import Path
 from omegaconf import DictConfig, ListConfig
 
 from . import __version__
+from .errors import JobRefused
 
 log = logging.getLogger(__name__)
 PACKAGE = Path(__file__).resolve().parent
@@ -131,11 +132,36 @@ def changes(old: dict | None, new: dict) -> list[str]:
     return out
 
 
+def text_sha1(text: str) -> str:
+    return hashlib.sha1(text.encode()).hexdigest()
+
+
+def edited_metrics(folder: Path) -> str:
+    """Why the folder's ``metrics.json`` is not the one its job wrote (its sha1 differs from the one
+    the job recorded in ``fingerprint.json``), or ``""``. Jobs of older versions recorded none."""
+    from .ledger import read_ledger
+
+    folder = Path(folder)
+    recorded = (read_ledger(folder / "fingerprint.json", {}) or {}).get("metrics_sha1")
+    if not recorded or not (folder / "metrics.json").exists():
+        return ""
+    now = text_sha1((folder / "metrics.json").read_text())
+    return "" if now == recorded else (f"metrics.json was changed since its job wrote it (sha1 {recorded[:12]} "
+                                       f"recorded, {now[:12]} now)")
+
+
+def _trained_anything(folder: Path) -> bool:
+    """Whether a job folder holds a checkpoint or a training state (every kind saves ``.pt`` files)."""
+    return any(folder.rglob("*.pt"))
+
+
 def changed_job(folder: Path, fp: dict, redo: bool = False) -> bool:
     """Whether a job folder holds results (``metrics.json``) or an interrupted run
-    (``fingerprint.json``, written when a job starts) of other inputs than ``fp``. Those are
-    refused with an error naming what changed, or, with ``redo``, logged and True returned (the
-    caller starts afresh). False when they match or the folder holds neither."""
+    (``fingerprint.json``, written when a job starts) of other inputs than ``fp``, or a
+    ``metrics.json`` edited since its job wrote it. Those are refused with an error naming what
+    changed, or, with ``redo``, logged and True returned (the caller starts afresh). An
+    interrupted run that saved no model or training state has nothing to protect: True (start
+    afresh), logged. False when they match or the folder holds neither."""
     from .ledger import read_ledger
 
     folder = Path(folder)
@@ -147,11 +173,18 @@ def changed_job(folder: Path, fp: dict, redo: bool = False) -> bool:
     else:
         return False
     diff = changes(old, fp)
+    edited = edited_metrics(folder) if metrics_path.exists() else ""
+    if edited:
+        diff.append(edited)
     if not diff:
         return False
     lines = "\n  ".join(diff)
+    if what != "finished" and not _trained_anything(folder):
+        log.info("%s: started with other inputs, but saved no model or training state: starting afresh:\n  %s",
+                 folder, lines)
+        return True
     if not redo:
-        raise RuntimeError(f"{folder}: this job was {what} with other inputs; what changed:\n  {lines}\n"
+        raise JobRefused(f"{folder}: this job was {what} with other inputs; what changed:\n  {lines}\n"
                            "Rerun with force=true to redo it (its results are replaced), or choose another "
                            "paths.root to keep both.")
     log.info("%s: %s with other inputs, redoing it:\n  %s", folder, what, lines)

@@ -20,6 +20,8 @@ import threading
 import time
 from pathlib import Path
 
+from .errors import JobRefused, Stopped
+
 log = logging.getLogger(__name__)
 
 
@@ -155,10 +157,11 @@ class FitClock:
 
 @contextlib.contextmanager
 def interrupt_on_signals():
-    """SIGTERM / SIGHUP (a closed terminal, a cluster's time limit, `kill`) raise KeyboardInterrupt
-    in the main thread while the block runs, so that its cleanup runs as for Ctrl-C."""
+    """SIGTERM / SIGHUP (a closed terminal, a cluster's time limit, `kill`) raise
+    :class:`carfollow.errors.Stopped` (a KeyboardInterrupt) in the main thread while the block
+    runs, so that its cleanup runs as for Ctrl-C."""
     def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise Stopped(signum)
 
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -191,7 +194,7 @@ def exclusive(state_path: Path):
             if e.errno not in (errno.EAGAIN, errno.EACCES):
                 raise
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
-            raise RuntimeError(f"{state_path} is being trained by another process (pid {holder}), perhaps "
+            raise JobRefused(f"{state_path} is being trained by another process (pid {holder}), perhaps "
                                f"left running by an interrupted run; end it (kill {holder}) and start "
                                "again") from None
         os.ftruncate(fd, 0)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from . import fingerprint as fp
 from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
+from .errors import JobRefused, full_errors, reported
 from .experiments import adaptivity, sweep, validation
 from .experiments.comparison import comparison_stage
 from .experiments.floors import floors_stage
@@ -121,6 +123,10 @@ def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
     path = job.folder(runs, cfg.data.name) / "metrics.json"
     if not path.exists():
         return False
+    edited = fp.edited_metrics(path.parent)
+    if edited:
+        log.warning("%s: %s; the job is redone", path.parent, edited)
+        return False
     overrides = [f"model={job.model}", f"driver={job.driver}", *sweep.seed_overrides(job.seeds, together=True),
                  f"selection_holdout={float(cfg.selection_holdout)}", *sweep.data_overrides(cfg.data),
                  sweep.tweaks_override(cfg.overrides), *(a for a in cfg.launcher_args if not a.startswith("hydra"))]
@@ -130,15 +136,21 @@ def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
     return not changed
 
 
-def _compose_train(overrides: list[str]) -> DictConfig:
-    """The config ``carfollow.train`` composes from ``overrides``, inside or outside a Hydra app."""
+def _compose(config_name: str, overrides: list[str]) -> DictConfig:
+    """The config ``config_name`` (``train``, ``reproduce``) composed from ``overrides``, inside or
+    outside a Hydra app."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     if GlobalHydra.instance().is_initialized():
-        return compose(config_name="train", overrides=overrides)
+        return compose(config_name=config_name, overrides=overrides)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config_name="train", overrides=overrides)
+        return compose(config_name=config_name, overrides=overrides)
+
+
+def _compose_train(overrides: list[str]) -> DictConfig:
+    """The config ``carfollow.train`` composes from ``overrides``."""
+    return _compose("train", overrides)
 
 
 def _natural(s: str):
@@ -278,28 +290,39 @@ NOT_THE_RUN = ("paths", "threads", "progress", "launcher", "launcher_args", "ove
 REPORT_FILES = ("REPORT.md", "results.json", "figures")
 
 
-def claim_folder(cfg: DictConfig, out: Path, data_digest: str) -> None:
+def _claim(cfg: DictConfig) -> dict:
+    """What makes a report folder this run's: the pipeline's settings and the data's content (the
+    code version is left out: a run resumed after an update is the same run; its jobs are redone
+    where the code changed). Data not there yet (synthetic drivers to generate) hashes as none."""
+    return fp.make(fp.settings(cfg, NOT_THE_RUN), fp.data_digest(Path(cfg.data.path).resolve()), code="")
+
+
+def check_folder(cfg: DictConfig, out: Path) -> None:
     """Refuse a folder that holds the report of another run (other settings or data) unless
-    ``overwrite=true``; then record this run as the folder's. The code version is left out: a
-    run resumed after an update is the same run (its jobs are redone where the code changed)."""
-    record = out / "stages" / "run.json"
-    mine = fp.make(fp.settings(cfg, NOT_THE_RUN), data_digest, code="")
+    ``overwrite=true``. Reads only: it runs before anything is written there (the pipeline calls
+    it first, and ``python -m carfollow.reproduce`` before Hydra writes its ``.hydra/`` and log)."""
     present = [name for name in REPORT_FILES if (out / name).exists()]
-    changed = fp.changes(read_ledger(record, None), mine) if present else []
+    changed = fp.changes(read_ledger(out / "stages" / "run.json", None), _claim(cfg)) if present else []
     if changed and not cfg.overwrite:
         lines = "\n  ".join(changed)
-        raise RuntimeError(f"{out} holds the report of another run ({', '.join(present)}); what differs:\n  {lines}\n"
-                           "Pass overwrite=true to replace it, or write elsewhere (paths.root=...).")
+        raise JobRefused(f"{out} holds the report of another run ({', '.join(present)}); what differs:\n  {lines}\n"
+                         "Pass overwrite=true to replace it, or write elsewhere (paths.root=...).")
     if changed:
         log.warning("%s: overwriting the report of another run (overwrite=true)", out)
+
+
+def claim_folder(cfg: DictConfig, out: Path) -> None:
+    """Record this run as the folder's (after :func:`check_folder` let it in)."""
+    record = out / "stages" / "run.json"
     record.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(record, json.dumps(mine, indent=1))
+    write_atomic(record, json.dumps(_claim(cfg), indent=1))
 
 
 def _run(cfg: DictConfig, out: Path) -> dict:
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
     out = Path(out).resolve()
+    check_folder(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     with exclusive(out / "stages" / "run"):
         return _stages(cfg, out)
@@ -315,7 +338,7 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
     ds = stages.run("data", dataset_from_config, cfg.data)
     # every job reads exactly the same resolved data
     cfg = OmegaConf.merge(cfg, {"data": {"path": str(Path(cfg.data.path).resolve())}})
-    claim_folder(cfg, out, fp.data_digest(cfg.data.path))
+    claim_folder(cfg, out)
     described = stages.run("describe", describe_stage, ds, out)
     styles = described["styles"]
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)
@@ -364,8 +387,28 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="reproduce")
 def main(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir))
+    with reported():
+        run(cfg, Path(HydraConfig.get().runtime.output_dir))
+
+
+def check_folder_first(argv: list[str]) -> None:
+    """:func:`check_folder` on the folder the command line names, before Hydra writes its
+    ``.hydra/`` and ``reproduce.log`` into it. Command lines of Hydra's own (``--help``, ``-m``)
+    and ones that do not compose are left to Hydra, which reports them."""
+    if any(a.startswith("-") for a in argv):
+        return
+    try:
+        cfg = _compose("reproduce", argv)
+    except Exception:  # noqa: BLE001 - a bad override: Hydra's own error says it better
+        return
+    try:
+        check_folder(cfg, Path(cfg.paths.root).resolve())
+    except JobRefused as e:
+        if full_errors():
+            raise
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":
+    check_folder_first(sys.argv[1:])
     main()

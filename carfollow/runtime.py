@@ -6,10 +6,14 @@ adaptivity worker, the benchmarks) calls :func:`prepare_process` first.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
+import signal
 import sys
+import threading
+import time
 
 import torch
 
@@ -59,6 +63,10 @@ def keep_freed_memory() -> bool:
 
 def prepare_process(threads: int) -> None:
     """``threads`` torch threads, and freed memory kept for reuse (:func:`keep_freed_memory`)."""
+    if int(threads) < 1:
+        from .errors import ConfigError
+
+        raise ConfigError(f"threads={threads}: a job needs at least 1 torch thread")
     set_threads(threads)
     keep_freed_memory()
 
@@ -78,3 +86,38 @@ def check_fits_memory(what: str, needed: int) -> None:
     if total and needed > total // 2:
         raise ValueError(f"{what} needs about {needed / 2**30:.1f} GiB, more than half this machine's memory "
                          f"({total / 2**30:.0f} GiB); lower it")
+
+
+_watchdog: threading.Thread | None = None
+_idle = threading.Event()
+_idle.set()
+
+
+@contextlib.contextmanager
+def ended_with_parent(poll: float = 0.5, grace: float = 30.0):
+    """While the block runs a job, end it once this process's parent is gone; the process exits
+    then too. For the worker processes of a local multirun (Hydra's joblib launcher): ``kill -9``
+    of the sweep would leave them running under PID 1, holding their job's lock and racing a
+    resumed run for its checkpoints. A parent's death shows as a change of ``getppid()``; the job
+    gets SIGTERM (its cleanup runs, :func:`carfollow.ledger.interrupt_on_signals`), up to
+    ``grace`` s, then the worker exits. One watcher per process: workers are reused for several jobs."""
+    global _watchdog
+    if _watchdog is None:
+        parent = os.getppid()
+
+        def watch():
+            while os.getppid() == parent:
+                time.sleep(poll)
+            log.warning("the process that started this worker (pid %d) is gone: stopping", parent)
+            if not _idle.is_set():
+                os.kill(os.getpid(), signal.SIGTERM)
+                _idle.wait(grace)
+            os._exit(128 + signal.SIGTERM)
+
+        _watchdog = threading.Thread(target=watch, name="ended-with-parent", daemon=True)
+        _watchdog.start()
+    _idle.clear()
+    try:
+        yield
+    finally:
+        _idle.set()

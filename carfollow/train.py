@@ -19,6 +19,7 @@ A job of several ``seeds`` (folder ``seeds-0-1-2``) writes each seed's ``models/
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -27,15 +28,18 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from . import fingerprint
 from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
 from .data.source import data_path, dataset_from_config
+from .errors import ConfigError, reported
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
-from .models import FitTask, get_kind, load_checkpoint, load_policy
-from .runtime import prepare_process
+from .models import KINDS, FitTask, get_kind, load_checkpoint, load_policy
+from .models.checkpoint import check_owner
+from .runtime import ended_with_parent, prepare_process
 from .sim.scoring import score_policy
 
 log = logging.getLogger("carfollow.train")
@@ -52,13 +56,20 @@ def resolve_drivers(ds: Dataset, driver: str) -> list[str]:
     numeric_ids = any(d.lstrip("-").isdigit() for d in ds.drivers)
     # with numeric ids an index would be ambiguous (ids 1, 2, 3: is driver=1 the id or the
     # second driver?), and a sweep over indexes would silently skip a driver: ids only
-    if (driver.lstrip("-").isdigit() and not numeric_ids
-            and -len(ds.drivers) <= int(driver) < len(ds.drivers)):
+    if driver.isdigit() and not numeric_ids and int(driver) < len(ds.drivers):
         return [ds.drivers[int(driver)]]
     also = ("; the ids are numbers, so a number is read as an id, never as an index" if numeric_ids
             else f" (or an index 0..{len(ds.drivers) - 1}, or 'all')")
-    raise KeyError(f"{ds.source}: no driver {driver!r}; drivers are {ds.drivers[:8]}"
-                   f"{' ...' if len(ds.drivers) > 8 else ''}{also}")
+    if driver.startswith("-") and driver[1:].isdigit() and not numeric_ids:
+        also += "; indexes count from 0, there are no negative ones"
+    raise UnknownDriver(f"{ds.source}: no driver {driver!r}; drivers are {ds.drivers[:8]}"
+                        f"{' ...' if len(ds.drivers) > 8 else ''}{also}")
+
+
+class UnknownDriver(ConfigError, KeyError):
+    """``driver=`` names no driver of the data (a KeyError, as a lookup that failed)."""
+
+    __str__ = Exception.__str__  # KeyError's would quote the message
 
 
 def model_node(cfg: DictConfig) -> DictConfig:
@@ -96,7 +107,24 @@ def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, di
         own = ds.select(driver)
         scores[driver] = {split: score_policy(policy, own.select(split=split))
                           for split in ("calibration", "validation")}
+        if not own.select(split="validation").periods:
+            log.warning("%s: driver %r has no validation periods: fitted, but not scored (its 'validation' "
+                        "entry in metrics.json is empty)", ds.source, driver)
     return scores
+
+
+def model_config(cfg: DictConfig):
+    """The model's config dataclass and its kind, which must be the kind the schema is for:
+    ``model=loess model.kind=idm`` would hand IDM's fitter Loess's settings."""
+    model_cfg = OmegaConf.to_object(model_node(cfg))
+    kind = get_kind(model_cfg.kind)
+    if not isinstance(model_cfg, kind.config):
+        schema_of = [k for k, v in KINDS.items() if isinstance(model_cfg, v.config)]
+        raise ConfigError(f"model.kind={model_cfg.kind!r}, but model={model_cfg.name} holds the settings of kind "
+                          f"{schema_of[0] if schema_of else type(model_cfg).__name__!r} ({type(model_cfg).__name__}); "
+                          f"a kind's settings come from its own schema: choose a model config of kind "
+                          f"{model_cfg.kind!r} (conf/model/*.yaml) instead of changing model.kind")
+    return model_cfg, kind
 
 
 def slurm_job_id(env=None) -> str | None:
@@ -146,6 +174,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
 
 def _run(cfg: DictConfig, out_dir: Path) -> dict:
     metrics_path = out_dir / "metrics.json"
+    model_cfg, kind = model_config(cfg)  # before anything is written or read
     fp = job_fingerprint(cfg)
     force = bool(cfg.force) or fingerprint.changed_job(out_dir, fp, redo=cfg.redo_changed)
     if metrics_path.exists() and not force:
@@ -160,8 +189,6 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     drivers = resolve_drivers(ds, cfg.driver)
     seeds = job_seeds(cfg)
     folders = seed_dirs(out_dir, seeds)
-    model_cfg = OmegaConf.to_object(model_node(cfg))
-    kind = get_kind(model_cfg.kind)
     cal, val = (ds.select(drivers, split=s) for s in ("calibration", "validation"))
     log.info("fitting %s (%s) on %d driver(s) of %s: %d calibration periods (%.0f min) to fit and select on; "
              "%d validation periods (%.0f min) held out for scoring", model_cfg.name, model_cfg.kind,
@@ -170,7 +197,7 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
         log.info("... for each of the seeds %s", seeds)
     tasks = [FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=s, out_dir=folders[s],
                      log_dir=folders[s] / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress,
-                     selection_holdout=float(cfg.selection_holdout)) for s in seeds]
+                     selection_holdout=float(cfg.selection_holdout), job=fingerprint.key(fp)) for s in seeds]
     clock_path = out_dir / "fit_time.json"
     if force:  # a fresh start: no resuming from, or reusing, the old run's checkpoints
         clock_path.unlink(missing_ok=True)
@@ -180,6 +207,9 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     with FitClock(clock_path) as clock:
         fitted = kind.fit_tasks(tasks, out_dir)
     fit_s = clock.this
+    for task, checkpoints in zip(tasks, fitted):  # whatever a kind reused or wrote, it must be this job's
+        for d, path in checkpoints.items():
+            check_owner(load_checkpoint(path), task.owner(d), path)
     results = {}
     for s, checkpoints in zip(seeds, fitted):
         scores = score_checkpoints(ds, checkpoints)
@@ -213,7 +243,10 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
             write_atomic(folders[s] / "metrics.json", json.dumps(r, indent=2))
         result = {"model": model_cfg.name, "kind": model_cfg.kind, "seeds": seeds,
                   "slurm_job_id": slurm_job_id(), "fingerprint": fp, "per_seed": {str(s): r for s, r in results.items()}}
-    write_atomic(metrics_path, json.dumps(result, indent=2))  # written last: its presence means the job finished
+    text = json.dumps(result, indent=2)
+    # the hash first: metrics.json without it reads as edited; with it and no metrics.json, as interrupted
+    write_atomic(out_dir / "fingerprint.json", json.dumps({**fp, "metrics_sha1": fingerprint.text_sha1(text)}, indent=1))
+    write_atomic(metrics_path, text)  # written last: its presence means the job finished
     return result
 
 
@@ -229,7 +262,12 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
 def main(cfg: DictConfig) -> None:
-    run(cfg, Path(HydraConfig.get().runtime.output_dir))
+    hc = HydraConfig.get()
+    multirun = hc.mode == RunMode.MULTIRUN
+    # a worker of the local launcher goes with the sweep that started it (kill -9 of the sweep)
+    local_worker = multirun and "joblib" in str(hc.launcher.get("_target_", ""))
+    with reported(multirun), ended_with_parent() if local_worker else contextlib.nullcontext():
+        run(cfg, Path(hc.runtime.output_dir))
 
 
 if __name__ == "__main__":

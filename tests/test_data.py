@@ -175,7 +175,7 @@ def test_ngsim_i80_loads_in_si_units():
 
 @needs_ngsim
 def test_transfollower_loads():
-    ds = load_dataset(SHARED / "ngsim_transfollower")
+    ds = load_dataset(SHARED / "ngsim_transfollower", allow_pickle=True)
     assert len(ds) == 403
     assert sum(p.split == "calibration" for p in ds) == 201
     p = ds.periods[0]
@@ -196,4 +196,4 @@ def test_transfollower_bad_shape(tmp_path):
     arr[0] = np.ones((20, 3))
     np.save(path, arr, allow_pickle=True)
     with pytest.raises(DataError, match="event 0: shape"):
-        load_dataset(path)
+        load_dataset(path, allow_pickle=True)

@@ -174,21 +174,26 @@ def test_describe_figure_refuses_an_existing_file(tmp_path, capsys, monkeypatch)
 
 
 def test_reproduce_refuses_a_folder_with_another_runs_report(tmp_path):
-    from carfollow.reproduce import claim_folder
+    from carfollow.reproduce import check_folder, claim_folder
 
+    data = tiny_dataset(tmp_path)
+    out = tmp_path / "out"
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="reproduce", overrides=["experiment=tiny", f"paths.root={tmp_path}"])
-    claim_folder(cfg, tmp_path, "digest-a")
-    (tmp_path / "REPORT.md").write_text("run a")
-    claim_folder(OmegaConf.merge(cfg, {"threads": 2}), tmp_path, "digest-a")  # the same run: fine
+        cfg = compose(config_name="reproduce", overrides=["experiment=tiny", "data=custom", f"data.path={data}",
+                                                           f"paths.root={out}"])
+    check_folder(cfg, out)  # an empty folder: nothing to refuse
+    claim_folder(cfg, out)
+    (out / "REPORT.md").write_text("run a")
+    check_folder(OmegaConf.merge(cfg, {"threads": 2}), out)  # the same run: fine
     with pytest.raises(RuntimeError, match=r"(?s)another run.*seeds: .*-> .*5.*overwrite=true"):
-        claim_folder(OmegaConf.merge(cfg, {"seeds": [5]}), tmp_path, "digest-a")
+        check_folder(OmegaConf.merge(cfg, {"seeds": [5]}), out)
+    rewrite(data, 0.9)
     with pytest.raises(RuntimeError, match="data content"):
-        claim_folder(cfg, tmp_path, "digest-b")
-    claim_folder(OmegaConf.merge(cfg, {"seeds": [5], "overwrite": True}), tmp_path, "digest-a")
-    (tmp_path / "stages" / "run.json").unlink()  # a report nobody can vouch for is another run's too
+        check_folder(cfg, out)
+    check_folder(OmegaConf.merge(cfg, {"seeds": [5], "overwrite": True}), out)
+    (out / "stages" / "run.json").unlink()  # a report nobody can vouch for is another run's too
     with pytest.raises(RuntimeError, match="another run"):
-        claim_folder(OmegaConf.merge(cfg, {"seeds": [5]}), tmp_path, "digest-a")
+        check_folder(OmegaConf.merge(cfg, {"seeds": [5]}), out)
 
 
 # --- 5. key columns and row numbers ----------------------------------------------------------------

@@ -148,7 +148,7 @@ def test_describe_ngsim(name, n, capsys):
         pytest.skip(f"{path} not available")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert describe_main([str(path), "--json"]) == 0
+        assert describe_main([str(path), "--json", *(["--allow-pickle"] if name == "ngsim_transfollower" else [])]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["n_drivers"] == n and result["n_periods"] == n
     assert result["table1"]["aggressive"]["gap"] < result["table1"]["conservative"]["gap"]

@@ -68,13 +68,13 @@ def detect_format(path: str | Path) -> str:
 
 
 def load_dataset(path: str | Path, format: str = "auto", options: ValidationOptions | None = None,
-                 split_seed: int = 0, calibration_fraction: float = 0.7, allow_pickle: bool = True) -> Dataset:
+                 split_seed: int = 0, calibration_fraction: float = 0.7, allow_pickle: bool = False) -> Dataset:
     """Read any supported format (``auto`` detects it) into a validated dataset.
 
     ``split_seed`` and ``calibration_fraction`` draw the split of files that carry none (native
     tables without a ``split`` column, event files not named ``val*``/``test*``); the NGSIM
-    manifest's split is fixed. ``allow_pickle=False`` refuses ``.npy`` files holding pickled
-    objects (event object arrays, dicts): unpickling can run code from the file.
+    manifest's split is fixed. ``.npy`` files holding pickled objects (event object arrays,
+    dicts) are refused unless ``allow_pickle``: unpickling can run code from the file.
     """
     options = options or ValidationOptions()
     if not 0.0 < calibration_fraction < 1.0:
@@ -222,11 +222,27 @@ def read_table(path: Path) -> pd.DataFrame:
         raise DataError(f"{source}: named {path.suffix or 'without a suffix'} but its content is {real}, not "
                         f"{expected}; rename it to the suffix of its real format, or convert it")
     try:
-        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+        return pd.read_parquet(path) if path.suffix == ".parquet" else _read_csv(path)
     except pd.errors.EmptyDataError:
         raise DataError(f"{source}: the file is empty") from None
     except (ValueError, OSError, UnicodeDecodeError) as e:
         raise DataError(f"{source}: not a readable {expected} file ({type(e).__name__}: {e})") from None
+
+
+#: Columns that name things (ids, splits): text, never numbers.
+KEY_COLUMNS = ("driver", "period", "split", "platoon")
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    """A CSV with its key columns read as the text they are: as numbers, ids ``3`` and ``03`` (or
+    ``1e3`` and ``1000``) would become one driver, and an id ``NA`` a blank. Only an empty cell is
+    blank there; the other columns keep pandas' missing-value words (``NaN``, ``NA``, ...)."""
+    from pandas._libs.parsers import STR_NA_VALUES
+
+    header = pd.read_csv(path, nrows=0).columns
+    keys = [c for c in header if c in KEY_COLUMNS]
+    return pd.read_csv(path, dtype={c: str for c in keys}, keep_default_na=False,
+                       na_values={c: sorted(STR_NA_VALUES) for c in header if c not in keys})
 
 
 def assign_splits(periods: list[Period], calibration_fraction: float = 0.7, seed: int = 0) -> None:
@@ -279,7 +295,7 @@ def read_ngsim_i80(path: Path, options: ValidationOptions) -> Dataset:
 
 
 # --- TransFollower T x 4 arrays -------------------------------------------------------------------
-def read_transfollower(path: Path, options: ValidationOptions, allow_pickle: bool = True, split_seed: int = 0,
+def read_transfollower(path: Path, options: ValidationOptions, allow_pickle: bool = False, split_seed: int = 0,
                        calibration_fraction: float = 0.7) -> Dataset:
     files = sorted([*path.glob("*.npy"), *path.glob("*.mat")]) if path.is_dir() else [path]
     periods = []
@@ -291,7 +307,11 @@ def read_transfollower(path: Path, options: ValidationOptions, allow_pickle: boo
             raise DataError(f"{file}: the file holds no events")
         found = []
         for k, ev in enumerate(events):
-            ev = np.asarray(ev, dtype=float)
+            try:
+                ev = np.asarray(ev, dtype=float)
+            except (TypeError, ValueError):
+                raise DataError(f"{where_event(file, k)}: holds a {type(ev).__name__}, not a T x 4 array of "
+                                "numbers") from None
             if ev.ndim != 2 or ev.shape[1] != 4:
                 raise DataError(f"{file}, event {k}: shape {ev.shape}, expected T x 4 "
                                 "(spacing, speed, relative speed, leader speed)")
@@ -322,7 +342,7 @@ def draw_event_splits(periods: list[Period], calibration_fraction: float, seed: 
         periods[i].split = "calibration" if rank < n_cal else "validation"
 
 
-def read_events(file: Path, allow_pickle: bool = True) -> list:
+def read_events(file: Path, allow_pickle: bool = False) -> list:
     """The T x 4 events of one file: a ``.npy`` numeric block ``(N, T, 4)`` or ``(T, 4)``, a
     ``.npy`` object array of events, or a dict of arrays (a pickled dict in a ``.npy``, or a
     ``.mat`` file) whose :data:`EVENT_KEY` entry holds them. Anything else is a ``DataError``
@@ -373,8 +393,10 @@ def _load_npy(file: Path, allow_pickle: bool) -> np.ndarray:
         raise DataError(f"{file}: not a readable .npy array ({e})") from None
     if not allow_pickle:
         raise DataError(f"{file}: holds pickled Python objects (an object array or a dict); unpickling can run code "
-                        "from the file, so it is refused: for a file you trust, set data.allow_pickle=true")
-    log.info("%s: unpickling the file's objects (only load files you trust; data.allow_pickle=false refuses)", file)
+                        "from the file (CVE-2019-6446), so it is refused. For a file you trust, opt in with "
+                        "data.allow_pickle=true (load_dataset(..., allow_pickle=True)); or save the events as a "
+                        "numeric (N, T, 4) array or the package's table (docs/data.md), which need no pickle")
+    log.info("%s: unpickling the file's objects (data.allow_pickle=true: only for files you trust)", file)
     try:
         return np.load(file, allow_pickle=True)
     except (ValueError, OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError) as e:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from ..errors import UserError
 from .dataset import DT, Period
 
 log = logging.getLogger(__name__)
@@ -21,7 +22,7 @@ log = logging.getLogger(__name__)
 SPEED_RANGE = (0.0, 70.0)  # m/s; 252 km/h is beyond any follower in car-following data
 
 
-class DataError(ValueError):
+class DataError(UserError, ValueError):
     """A dataset that cannot be used as it is. The message names file, column and row."""
 
 
@@ -43,6 +44,11 @@ class ValidationOptions:
     """Warn when spacing departs from the integral of relative speed by more than this RMS, m."""
     min_length: int = 2
     """Shortest period accepted, samples."""
+    max_spacing: float = 1000.0
+    """Largest net gap accepted, m: car following ends long before 1 km (a gap beyond it is a
+    sensor or unit error, and would wreck every model's fit)."""
+    max_acceleration: float = 20.0
+    """Largest |a_follower| accepted where the data gives it, m/s^2 (2 g: no car brakes harder)."""
     platoon_speed_tol: float = 0.1
     """In a platoon, the leader speed of position k must equal the follower speed of position k - 1
     within this (m/s, largest difference): they are the same car."""
@@ -89,10 +95,10 @@ def check_finite(frame: pd.DataFrame, columns, source: str, row_offset: int = 0)
         bad = ~np.isfinite(values)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataError(
-                f"{where(source, c, row_offset + i)}: {int(bad.sum())} non-numeric or NaN value(s) "
-                f"(first: {frame[c].iloc[i]!r})"
-            )
+            first = frame[c].iloc[i]
+            shown = str(first.item()) if isinstance(first, np.generic) else repr(first)  # inf, not np.float64(inf)
+            raise DataError(f"{where(source, c, row_offset + i)}: {int(bad.sum())} non-numeric, NaN or infinite "
+                            f"value(s) (first: {shown})")
 
 
 def regular_time(t: np.ndarray, opts: ValidationOptions, source: str, row_offset=0) -> bool:
@@ -148,6 +154,19 @@ def check_period(p: Period, opts: ValidationOptions, row_offset=0) -> None:
                 f"{where(src, name, row_of(row_offset, i))}: speed {values[i]:.3g} m/s outside [{lo:g}, {hi:g}] "
                 f"in period {p.period!r} (wrong units, or a sign convention?)"
             )
+    bad = p.spacing > opts.max_spacing
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise DataError(
+            f"{where(src, 'spacing', row_of(row_offset, i))}: spacing {p.spacing[i]:.3g} m > {opts.max_spacing:g} m "
+            f"in period {p.period!r}: no car-following gap is that long (a sensor or unit error?)")
+    if p.a_follower is not None:
+        bad = ~np.isfinite(p.a_follower) | (np.abs(p.a_follower) > opts.max_acceleration)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataError(
+                f"{where(src, 'a_follower', row_of(row_offset, i))}: acceleration {p.a_follower[i]:.3g} m/s^2 "
+                f"beyond +-{opts.max_acceleration:g} m/s^2 in period {p.period!r} (wrong units?)")
     bad = p.spacing <= 0
     if bad.any():
         i = int(np.flatnonzero(bad)[0])

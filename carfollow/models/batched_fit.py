@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from .checkpoint import save_checkpoint
-from .registry import FitTask, driver_seed
+from .registry import FitTask, driver_seed, safe_name
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +29,7 @@ def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_sta
     if not todo:
         return outs
     splits = [tasks[i].selection_split(d) for i, d in todo]
-    writers = [SummaryWriter(str(tasks[i].log_dir / str(d))) for i, d in todo]
+    writers = [SummaryWriter(str(tasks[i].log_dir / safe_name(d))) for i, d in todo]
     try:
         net, logs = train([fit for fit, _ in splits], [driver_seed(tasks[i].seed, d) for i, d in todo], cfg,
                           tasks[0].progress, writers, desc=cfg.name, holdouts=[hold for _, hold in splits])
@@ -41,6 +41,7 @@ def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_sta
         summary = ", ".join(f"{k} {v:.5g}" for k, v in logs[m].items())
         log.info("%s %s seed %d: %s", cfg.name, driver, task.seed, summary)
         outs[i][driver] = save_checkpoint(task.checkpoint_path(driver), kind, checkpoint_state(net, m),
-                                          task.config_yaml, training={k: float(v) for k, v in logs[m].items()},
+                                          task.config_yaml, owner=task.owner(driver),
+                                          training={k: float(v) for k, v in logs[m].items()},
                                           selection_holdout=task.selection_holdout, seed=task.seed)
     return outs

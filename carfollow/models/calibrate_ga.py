@@ -361,7 +361,8 @@ def fit_idm(task: FitTask) -> dict:
                         cfg.lower[PARAM_NAMES.index(b["param"])], cfg.upper[PARAM_NAMES.index(b["param"])])
         state = {"params": torch.as_tensor(best.params, dtype=torch.float64).reshape(1, -1),
                  "min_spacing": float(cfg.min_spacing), "max_deceleration": float(cfg.max_deceleration)}
-        out[driver] = save_checkpoint(task.checkpoint_path(driver), "idm", state, task.config_yaml, param_names=list(PARAM_NAMES),
+        out[driver] = save_checkpoint(task.checkpoint_path(driver), "idm", state, task.config_yaml, owner=task.owner(driver),
+                                      param_names=list(PARAM_NAMES),
                                       fitness=best.fitness, spacing_rmspe=best.spacing_rmspe,
                                       collisions=best.collisions, runs=[r.as_dict() for r in runs],
                                       selection={"holdout_periods": len(holdout), "runs_on_slice": on_slice},

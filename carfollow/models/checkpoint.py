@@ -17,21 +17,27 @@ from typing import Any
 
 import torch
 
+from ..errors import UserError
+
 FORMAT_VERSION = 1
 
 
 def save_checkpoint(path: str | Path, kind: str, state: dict[str, Any], config_yaml: str = "",
-                    **extra: Any) -> Path:
+                    owner: dict | None = None, **extra: Any) -> Path:
+    """``owner`` (:meth:`carfollow.models.registry.FitTask.owner`): the job the checkpoint belongs to,
+    checked by :func:`check_owner` before a job reuses a checkpoint it finds in its folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format_version": FORMAT_VERSION, "kind": kind, "config_yaml": config_yaml, "state": state, **extra}
+    if owner is not None:
+        payload["owner"] = dict(owner)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
     return path
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint file that cannot be used: truncated, corrupt, foreign, or missing keys."""
 
 
@@ -64,6 +70,28 @@ def require_keys(payload: dict[str, Any], keys: Iterable[str], path: str | Path 
     if missing:
         raise CheckpointError(f"{path or '<checkpoint>'}: {payload.get('kind')!r} checkpoint lacks {missing} "
                               "(written by another version, or not this kind's); delete it or rerun with force=true")
+
+
+def _who(owner: dict) -> str:
+    job = f", job {owner['job'][:12]}" if owner.get("job") else ""
+    return (f"{owner.get('kind')} model {owner.get('model')!r} (driver {owner.get('driver')!r}, "
+            f"seed {owner.get('seed')}{job})")
+
+
+def check_owner(payload: dict[str, Any], expected: dict, path: str | Path = "") -> None:
+    """A checkpoint found in a job's folder must be that job's own: the same kind, model name,
+    driver and seed, and (where ``expected`` names one) the same job fingerprint. Anything else,
+    a checkpoint of another model copied there or one that records no owner, is refused, naming
+    both, instead of being reused as this job's result."""
+    owner = payload.get("owner")
+    if not isinstance(owner, dict):
+        raise CheckpointError(f"{path or '<checkpoint>'}: a {payload.get('kind')!r} checkpoint that records no owning "
+                              f"job (written by an older carfollow, or not by a carfollow job), found where "
+                              f"{_who(expected)} belongs; delete it or rerun with force=true")
+    keys = [k for k in ("kind", "model", "driver", "seed", "job") if k != "job" or expected.get("job")]
+    if any(str(owner.get(k)) != str(expected.get(k)) for k in keys):
+        raise CheckpointError(f"{path or '<checkpoint>'}: this checkpoint is {_who(owner)}, not this job's "
+                              f"{_who(expected)}; move it away, or rerun with force=true to refit")
 
 
 def load_policy(path: str | Path):

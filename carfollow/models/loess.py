@@ -225,7 +225,8 @@ def fit(task: FitTask):
         state = {"values": torch.as_tensor(values, dtype=torch.float32)[None],
                  "lower": torch.as_tensor(lo, dtype=torch.float64)[None],
                  "upper": torch.as_tensor(hi, dtype=torch.float64)[None], "axes": list(AXES)}
-        out[driver] = save_checkpoint(task.checkpoint_path(driver), "loess", state, task.config_yaml, samples=len(x),
+        out[driver] = save_checkpoint(task.checkpoint_path(driver), "loess", state, task.config_yaml, owner=task.owner(driver),
+                                      samples=len(x),
                                       enp=model.enp)
     return out
 

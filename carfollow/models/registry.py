@@ -7,6 +7,7 @@ registry, so adding a model means adding one module.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import zlib
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..data.dataset import Dataset
+from ..data.validate import DataError
 from ..sim.simulator import Policy
 from .selection import DEFAULT_HOLDOUT, selection_split
 
@@ -47,16 +49,36 @@ class FitTask:
     selection_holdout: float = DEFAULT_HOLDOUT
     """Share of each driver's calibration periods held out for selection and early stopping, the
     same for every kind of a run (:mod:`carfollow.models.selection`); 0 holds out nothing."""
+    job: str = ""
+    """The job's fingerprint key (:func:`carfollow.fingerprint.key`), recorded in every checkpoint
+    it writes; empty for fits outside a ``carfollow.train`` job (then only kind, model, driver
+    and seed are checked)."""
+
+    def __post_init__(self):
+        check_file_names(self.drivers, self.data.source)
 
     def checkpoint_path(self, driver: str) -> Path:
         return self.out_dir / "models" / f"{safe_name(driver)}.pt"
 
+    def owner(self, driver: str) -> dict:
+        """What a checkpoint of ``driver`` written by this task records as its owner."""
+        return {"kind": self.model.kind, "model": self.model.name, "driver": str(driver), "seed": int(self.seed),
+                "job": self.job}
+
+    def check_own(self, driver: str, path: Path) -> None:
+        """``path`` (an existing checkpoint) must be this task's own for ``driver``."""
+        from .checkpoint import check_owner, load_checkpoint
+
+        check_owner(load_checkpoint(path), self.owner(driver), path)
+
     def pending(self) -> tuple[dict[str, Path], list[str]]:
-        """Drivers already fitted (checkpoint exists, not ``force``) and those still to fit."""
+        """Drivers already fitted (checkpoint exists, not ``force``; it must be this task's own) and
+        those still to fit."""
         done, todo = {}, []
         for driver in self.drivers:
             path = self.checkpoint_path(driver)
             if path.exists() and not self.force:
+                self.check_own(driver, path)
                 log.info("%s: checkpoint %s exists, skipping (force=true to refit)", driver, path)
                 done[driver] = path
             else:
@@ -88,7 +110,28 @@ def driver_seed(seed: int, driver: str) -> int:
 
 
 def safe_name(driver: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(driver))
+    """The file name of a driver id, one to one: an id of plain characters (ASCII letters, digits,
+    ``-_.``, not starting with a dot, at most 64) is its own name; any other gets its unsafe
+    characters replaced and 8 hex digits of the id's sha1 appended (ids ``x/1`` and ``x_1`` give
+    ``x_1-<hash>`` and ``x_1``), so two ids never share a checkpoint."""
+    s = str(driver)
+    plain = "".join(c if (c.isascii() and c.isalnum()) or c in "-_." else "_" for c in s)
+    if plain == s and s and not s.startswith(".") and len(s) <= 64:
+        return s
+    return f"{plain.lstrip('.')[:48] or 'id'}-{hashlib.sha1(s.encode()).hexdigest()[:8]}"
+
+
+def check_file_names(drivers: list[str], source: str = "") -> None:
+    """Two driver ids whose file names would clash (on a case-insensitive file system too, as on
+    macOS and Windows: ``A`` and ``a``) are an error naming both."""
+    seen: dict[str, str] = {}
+    for d in drivers:
+        name = safe_name(d).casefold()
+        if name in seen and seen[name] != str(d):
+            raise DataError(f"{source or '<data>'}: driver ids {seen[name]!r} and {str(d)!r} would share the "
+                            f"checkpoint file {safe_name(d)}.pt (file names ignore case on some systems); "
+                            "rename one of them")
+        seen[name] = str(d)
 
 
 @dataclass(frozen=True)

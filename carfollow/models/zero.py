@@ -33,7 +33,9 @@ class ZeroPolicy:
 
 
 def fit(task: FitTask):
-    return {d: save_checkpoint(task.checkpoint_path(d), "zero", {}, task.config_yaml) for d in task.drivers}
+    done, todo = task.pending()  # a kind reuses only its own checkpoints (task.pending checks whose they are)
+    return {**done, **{d: save_checkpoint(task.checkpoint_path(d), "zero", {}, task.config_yaml, owner=task.owner(d))
+                       for d in todo}}
 
 
 KIND = register(ModelKind("zero", ZeroConfig, fit, lambda payload: ZeroPolicy(), uses_seed=False))

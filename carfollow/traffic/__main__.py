@@ -5,6 +5,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from ..config import register_configs
+from ..errors import reported
 from ..train import CONF_DIR
 from .job import run
 
@@ -13,7 +14,8 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="traffic")
 def main(cfg: DictConfig) -> None:
-    run(cfg, HydraConfig.get().runtime.output_dir)
+    with reported():
+        run(cfg, HydraConfig.get().runtime.output_dir)
 
 
 if __name__ == "__main__":

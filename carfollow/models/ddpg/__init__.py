@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..checkpoint import load_checkpoint
+from ..checkpoint import check_owner, load_checkpoint
 from ..registry import FitTask, ModelKind, register, safe_name
 from .config import DDPGConfig, check_config
 from .networks import DDPGPolicy, batched_mlp_from_state
@@ -29,11 +29,13 @@ def _as_config(model) -> DDPGConfig:
     raise TypeError(f"ddpg expects a DDPGConfig, got {type(model).__name__}")
 
 
-def _finished(path: Path, cfg: DDPGConfig, holdout: float) -> bool:
-    """A policy checkpoint that already holds this config's full run."""
+def _finished(path: Path, cfg: DDPGConfig, holdout: float, task: FitTask, driver: str) -> bool:
+    """A policy checkpoint that already holds this config's full run. One found there must be the
+    task's own (:func:`check_owner`), finished or not: a foreign one is refused, never overwritten."""
     if not path.exists():
         return False
     payload = load_checkpoint(path)
+    check_owner(payload, task.owner(driver), path)
     return (int(payload.get("episodes_done", 0)) == cfg.episodes
             and float(payload.get("selection_holdout", 0.0)) == holdout
             and not config_changes(dict(payload.get("ddpg_config", {})), cfg))
@@ -61,14 +63,17 @@ def fit_many(tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
         chunk = agents[i:i + n]
         paths = [t.checkpoint_path(d) for t, d in chunk]
         label = ", ".join(d if len(seeds) == 1 else f"{d}/seed {t.seed}" for t, d in chunk)
-        if not first.force and all(_finished(p, cfg, t.selection_holdout) for p, (t, _) in zip(paths, chunk)):
+        # every path checked (no short cut): a foreign checkpoint anywhere in the batch is refused
+        finished = [] if first.force else [_finished(p, cfg, t.selection_holdout, t, d) for p, (t, d) in zip(paths, chunk)]
+        if finished and all(finished):
             log.info("ddpg batch %d (%s): finished checkpoints exist, skipping (force=true to redo)", i // n, label)
             continue
         name = f"batch-{i // n}.pt" if len(seeds) == 1 else f"batch-{i // n}-seeds-{'-'.join(map(str, seeds))}.pt"
         trainer = BatchTrainer(cfg, [d for _, d in chunk], first.data, first.seed, Path(state_dir) / "train_state" / name,
                                policy_paths=paths, config_yaml=first.config_yaml, progress=first.progress,
                                on_episode=on_episode, seeds=[t.seed for t, _ in chunk],
-                               holdout=first.selection_holdout, log_dirs=[t.log_dir / safe_name(d) for t, d in chunk])
+                               holdout=first.selection_holdout, log_dirs=[t.log_dir / safe_name(d) for t, d in chunk],
+                               owners=[t.owner(d) for t, d in chunk])
         trainer.run(resume=not first.force)
     return [{d: t.checkpoint_path(d) for d in t.drivers} for t in tasks]
 

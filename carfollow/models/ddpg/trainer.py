@@ -135,10 +135,13 @@ class BatchTrainer:
                  policy_paths: dict[str, Path] | Sequence[Path | None] | None = None, log_dir: Path | None = None,
                  config_yaml: str = "", progress: bool = True,
                  on_episode: Callable[[BatchTrainer, int], None] | None = None, seeds: Sequence[int] | None = None,
-                 holdout: float = DEFAULT_HOLDOUT, log_dirs: Sequence[Path] | None = None):
+                 holdout: float = DEFAULT_HOLDOUT, log_dirs: Sequence[Path] | None = None,
+                 owners: Sequence[dict] | None = None):
         self.cfg = check_config(cfg)
         self.drivers = [str(d) for d in drivers]
         self.K = K = len(self.drivers)
+        # each agent's policy checkpoint records the job it belongs to (FitTask.owner)
+        self.owners = list(owners) if owners is not None else [None] * K
         self.seeds = [int(s) for s in seeds] if seeds is not None else [int(seed)] * K
         if len(self.seeds) != K:
             raise ValueError(f"{len(self.seeds)} seeds for {K} agents")
@@ -532,7 +535,7 @@ class BatchTrainer:
             if path is not None:
                 p = self.policy_payload(k)
                 state = p.pop("state")
-                out[d] = save_checkpoint(path, "ddpg", state, self.config_yaml, **p)
+                out[d] = save_checkpoint(path, "ddpg", state, self.config_yaml, owner=self.owners[k], **p)
         return out
 
     # --- the protocol ----------------------------------------------------------------------------
