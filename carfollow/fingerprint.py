@@ -8,17 +8,26 @@ the work or refuses, naming what changed (:func:`changes`).
   force, output paths, labels); the caller names them.
 - data: a content hash of the data file, or of every file of a data folder (synthetic data
   included: its files are what the generator wrote from its config and seed).
-- code: the package version and a hash of the package's source files (``carfollow/**/*.py``,
-  less ``carfollow/report/``, which only renders results). It needs no git: it works the same
-  from a git checkout, an editable install without ``.git`` or an installed wheel, and it sees
-  uncommitted edits, which a git revision would not.
+- code: the package version and a hash of the source files of the code the result was computed
+  by, not of the whole package: the import closure (:func:`closure`) of the modules that compute
+  it (a train job: ``carfollow.train`` and its kind's module; a pipeline stage: its own module,
+  and the kind's where it loads models), found statically by reading every ``import`` /
+  ``from ... import`` statement of every module reached (relative ones and those inside
+  functions included), with each module's parent packages. So an edit of ``carfollow/traffic``
+  or ``carfollow/sumo`` refits no model, an edit of the IDM leaves DDPG's jobs alone, and an edit
+  of the simulator or the data layer refits every kind. The record (:func:`code`) names what it
+  is the code of and every file in it with its own hash, so :func:`changes` can say which files
+  changed. It needs no git: it works the same from a git checkout, an editable install without
+  ``.git`` or an installed wheel, and it sees uncommitted edits, which a git revision would not.
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import logging
+from collections.abc import Iterable
 from functools import lru_cache
 from pathlib import Path
 
@@ -28,16 +37,110 @@ from . import __version__
 
 log = logging.getLogger(__name__)
 PACKAGE = Path(__file__).resolve().parent
+PACKAGE_NAME = __name__.partition(".")[0]
 #: Source folders whose edits cannot change a computed result.
 RENDER_ONLY = ("report",)
 
 
-@lru_cache(maxsize=1)
-def code_version() -> str:
-    """``<version>+<first 12 hex digits of the sha1 over the package's source files>``."""
+def _module_file(name: str, root: Path) -> Path | None:
+    """The source file of module ``name`` (``carfollow.sim.simulator``) under the package folder
+    ``root``, or None when it is not a module of the package (an attribute, another package)."""
+    parts = name.split(".")
+    if parts[0] != PACKAGE_NAME:
+        return None
+    base = root.joinpath(*parts[1:])
+    for path in (base / "__init__.py", base.with_suffix(".py")):
+        if path.is_file():
+            return path
+    return None
+
+
+@lru_cache(maxsize=512)
+def _imported_names(path: str, module: str, size: int, mtime_ns: int) -> tuple[tuple[str, ...], ...]:
+    """Every ``import``/``from ... import`` statement of module ``module`` (its file ``path``),
+    anywhere in it (inside functions too), as (absolute module, names imported from it), relative
+    imports resolved; cached by the file's size and mtime."""
+    package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
+    try:
+        tree = ast.parse(Path(path).read_bytes(), filename=path)
+    except SyntaxError as e:
+        raise SyntaxError(f"{path}: cannot be parsed to fingerprint the code that imports it: {e}") from e
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(alias.name,) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                up = package.split(".")
+                base = ".".join(up[:len(up) - (node.level - 1)]) if node.level - 1 < len(up) else ""
+                target = ".".join(p for p in (base, node.module) if p)
+            else:
+                target = node.module or ""
+            out.append((target, *(alias.name for alias in node.names if alias.name != "*")))
+    return tuple(out)
+
+
+def closure(modules: Iterable[str], root: Path | None = None) -> list[str]:
+    """The modules of the package that importing ``modules`` runs, found statically: every
+    ``import``/``from ... import`` statement of each module (relative ones resolved, those inside
+    functions included), followed within the package, with every module's parent packages
+    (their ``__init__``, which an import runs first). Names are module names, sorted. What is
+    imported by a computed name (``importlib.import_module(f"...{name}")``, as
+    ``models.load_all`` does for every kind) is not followed: a job runs the kind it names, not
+    every kind the registry could load. ``root``: the package folder (default: this package's;
+    tests pass a copy)."""
+    root = PACKAGE if root is None else Path(root)
+    modules = list(modules)
+    for name in modules:
+        if _module_file(name, root) is None:
+            raise ModuleNotFoundError(f"{name}: not a module of the package at {root}")
+    seen: dict[str, Path] = {}
+    todo = list(modules)
+    for name in todo:
+        if name in seen:
+            continue
+        path = _module_file(name, root)
+        if path is None:  # another package's module, or an attribute imported from a module
+            continue
+        seen[name] = path
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # the parent packages
+        st = path.stat()
+        for target, *names in _imported_names(str(path), name, st.st_size, st.st_mtime_ns):
+            todo.append(target)
+            todo += [f"{target}.{n}" for n in names]  # ``from pkg import submodule``
+    return sorted(seen)
+
+
+def _source(name: str, root: Path) -> tuple[str, bytes]:
+    path = _module_file(name, root)
+    return f"{PACKAGE_NAME}/{path.relative_to(root).as_posix()}", path.read_bytes()
+
+
+def code(modules: Iterable[str], of: str, root: Path | None = None) -> dict:
+    """The code part of a fingerprint for a result computed by ``modules`` (and what they
+    import): ``{"of": of, "version": "<version>+<sha1 of their sources, 12 hex>", "modules":
+    {"carfollow/<file>": <its sha1, 12 hex>}}``. ``of`` names what ran (a kind, a
+    stage) for :func:`changes`; the per-file hashes let it name the files that changed."""
+    root = PACKAGE if root is None else Path(root)
+    files = dict(_source(name, root) for name in closure(modules, root))
     h = hashlib.sha1()
-    for path in sorted(PACKAGE.rglob("*.py")):
-        rel = path.relative_to(PACKAGE)
+    for rel in sorted(files):
+        h.update(rel.encode() + b"\0" + files[rel] + b"\0")
+    return {"of": of, "version": f"{__version__}+{h.hexdigest()[:12]}",
+            "modules": {rel: hashlib.sha1(files[rel]).hexdigest()[:12] for rel in sorted(files)}}
+
+
+def code_version(modules: Iterable[str] | None = None, root: Path | None = None) -> str:
+    """``<version>+<12 hex digits of the sha1 over the sources>``: those of the closure of
+    ``modules`` (:func:`closure`), or, without ``modules``, of every source file of the package
+    less ``carfollow/report/`` (for a result that depends on no one entry point)."""
+    if modules is not None:
+        return code(modules, "", root)["version"]
+    root = PACKAGE if root is None else Path(root)
+    h = hashlib.sha1()
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root)
         if rel.parts[0] in RENDER_ONLY or "__pycache__" in rel.parts:
             continue
         h.update(rel.as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
@@ -94,8 +197,9 @@ def settings(node, skip: tuple[str, ...] = ()) -> dict:
     return json.loads(json.dumps(plain(node, ""), sort_keys=True, default=str))
 
 
-def make(settings_: dict, data: str, code: str | None = None) -> dict:
-    """The fingerprint record stored beside a result (``code``: this code's version unless given)."""
+def make(settings_: dict, data: str, code: dict | str | None = None) -> dict:
+    """The fingerprint record stored beside a result (``code``: a :func:`code` record, a version
+    string, or None for the whole package's :func:`code_version`)."""
     return {"settings": settings_, "data": data, "code": code_version() if code is None else code}
 
 
@@ -127,8 +231,27 @@ def changes(old: dict | None, new: dict) -> list[str]:
     if old.get("data") != new.get("data"):
         out.append(f"data content: sha1 {str(old.get('data'))[:12] or '(none)'} -> {str(new.get('data'))[:12] or '(none)'}")
     if old.get("code") != new.get("code"):
-        out.append(f"code version: {old.get('code')} -> {new.get('code')}")
+        out.append(_code_change(old.get("code"), new.get("code")))
     return out
+
+
+def _code_change(old, new) -> str:
+    """One line on what differs between two code records (:func:`code`) or version strings."""
+    def version(c) -> str:
+        if isinstance(c, dict):
+            return f"{c.get('version')} ({len(c.get('modules', {}))} modules)"
+        return f"{c} (the whole package: recorded by an older version of carfollow)" if c else "(none)"
+
+    of = (new if isinstance(new, dict) else old if isinstance(old, dict) else {}).get("of")
+    line = f"code{f' of {of}' if of else ' version'}: {version(old)} -> {version(new)}"
+    if isinstance(old, dict) and isinstance(new, dict):
+        a, b = old.get("modules", {}), new.get("modules", {})
+        files = ([f"{f} changed" for f in sorted(a.keys() & b.keys()) if a[f] != b[f]]
+                 + [f"{f} added" for f in sorted(b.keys() - a.keys())]
+                 + [f"{f} no longer imported" for f in sorted(a.keys() - b.keys())])
+        if files:
+            line += f"; {', '.join(files[:8])}{f' and {len(files) - 8} more' if len(files) > 8 else ''}"
+    return line
 
 
 def changed_job(folder: Path, fp: dict, redo: bool = False) -> bool:

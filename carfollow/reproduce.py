@@ -152,8 +152,10 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     cache = out / "stages"
     cache.mkdir(parents=True, exist_ok=True)
     results = {}
-    inputs = fp.data_digest(ds.source) + " " + fp.code_version()
+    data = fp.data_digest(ds.source)
     for model, entry in fitted.items():
+        # the code that computes the inter-driver matrices: the validation module and the kind it loads
+        inputs = data + " " + fp.code_version(["carfollow.experiments.validation", *get_kind(entry["kind"]).modules])
         per_seed, by_checkpoints = {}, {}
         for seed, one in entry["per_seed"].items():
             key = fit_key(one["checkpoints"])

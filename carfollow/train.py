@@ -80,13 +80,22 @@ NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "tweaks"
                "data.report_suffix")
 
 
-def job_fingerprint(cfg: DictConfig) -> dict:
+def job_modules(kind: str) -> list[str]:
+    """The modules whose import closure is the code a job of ``kind`` runs: this one (the job:
+    data loading, scoring) and the kind's (:attr:`~carfollow.models.ModelKind.modules`)."""
+    return ["carfollow.train", *get_kind(kind).modules]  # by name: under ``python -m`` this is __main__
+
+
+def job_fingerprint(cfg: DictConfig, package: Path | None = None) -> dict:
     """What the job's results depend on: its settings (the model's with its tweaks), the data's
-    content and the code version. ``carfollow.reproduce`` computes it too, to know which jobs to
-    launch."""
+    content and the code of its kind (:func:`job_modules`; ``package``: the package folder to
+    read it from, this one's by default). ``carfollow.reproduce`` computes it too, to know which
+    jobs to launch."""
     own = fingerprint.settings(cfg, skip=NOT_RESULTS)
     own["model"] = fingerprint.settings(model_node(cfg))
-    return fingerprint.make(own, fingerprint.data_digest(data_path(cfg.data)))
+    kind = str(cfg.model.kind)
+    return fingerprint.make(own, fingerprint.data_digest(data_path(cfg.data)),
+                            fingerprint.code(job_modules(kind), of=kind, root=package))
 
 
 def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, dict]:

@@ -177,7 +177,7 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
         if "critic" not in load_checkpoint(checkpoints[s])}
     # and the data they retrain on, the seed, and the code (resumed states too must match these)
     sources = " ".join([fingerprint(sorted(source_files)), fp.data_digest(ds.source), f"seed={seed}",
-                        fp.code_version()])
+                        fp.code_version([__name__])])
     if result_path.exists():
         saved = json.loads(result_path.read_text())
         if saved.get("sources") == sources and saved.get("episodes") == cfg.episodes:

@@ -111,6 +111,12 @@ class ModelKind:
     """False for kinds whose fit does not depend on the seed (Loess, zero): a run with several
     seeds fits them once and reuses the fit for every seed."""
 
+    @property
+    def modules(self) -> list[str]:
+        """The modules that define this kind's fit and load: with what they import
+        (:func:`carfollow.fingerprint.closure`), the code a fit or a loaded policy runs."""
+        return sorted({self.fit.__module__, self.load.__module__})
+
     def fit_tasks(self, tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
         """``[fit(t) for t in tasks]``, batched through ``fit_many`` where the kind has one."""
         if self.fit_many is not None and len(tasks) > 1:

@@ -1,0 +1,95 @@
+"""The code part of a job's fingerprint is the import closure of what the job runs, not the package."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from carfollow import fingerprint
+from carfollow.train import job_fingerprint, job_modules
+
+from .test_train_config import compose_train, tiny_dataset
+
+PACKAGE = Path(fingerprint.__file__).resolve().parent
+
+
+def write(root: Path, rel: str, text: str) -> None:
+    path = root / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def test_closure_follows_every_import_form_and_only_those(tmp_path):
+    root = tmp_path / "carfollow"
+    write(root, "__init__.py", "")
+    write(root, "job.py", "import os\nfrom .a import x\nfrom . import b\nimport carfollow.c\n"
+                          "def f():\n    from .pkg.deep import y\n")
+    write(root, "a.py", "x = 1\n")
+    write(root, "b.py", "from .a import x\n")
+    write(root, "c.py", "")
+    write(root, "pkg/__init__.py", "from .side import z\n")  # runs before pkg.deep: in the closure
+    write(root, "pkg/side.py", "from ..a import x\nz = 0\n")
+    write(root, "pkg/deep.py", "from .. import a\ny = 2\n")
+    write(root, "unused.py", "from . import a\n")
+    write(root, "dynamic.py", "")
+    write(root, "loader.py", "import importlib\nimportlib.import_module('carfollow.' + 'dynamic')\n")
+    assert fingerprint.closure(["carfollow.job"], root) == [
+        "carfollow", "carfollow.a", "carfollow.b", "carfollow.c", "carfollow.job", "carfollow.pkg",
+        "carfollow.pkg.deep", "carfollow.pkg.side"]
+    assert fingerprint.closure(["carfollow.loader"], root) == ["carfollow", "carfollow.loader"]
+    with pytest.raises(ModuleNotFoundError, match="carfollow.nothere"):
+        fingerprint.closure(["carfollow.nothere"], root)
+
+
+def test_a_ddpg_job_runs_the_simulator_and_data_layers_but_not_traffic_sumo_or_other_kinds():
+    modules = fingerprint.closure(job_modules("ddpg"))
+    for needed in ("carfollow.train", "carfollow.models.ddpg.trainer", "carfollow.sim.simulator",
+                   "carfollow.sim.scoring", "carfollow.data.dataset", "carfollow.data.adapters"):
+        assert needed in modules
+    for foreign in ("carfollow.traffic", "carfollow.sumo", "carfollow.report", "carfollow.models.idm",
+                    "carfollow.models.rnn", "carfollow.sim.chain", "carfollow.reproduce"):
+        assert not any(m == foreign or m.startswith(foreign + ".") for m in modules), foreign
+
+
+def test_ddpg_job_fingerprint_changes_with_the_simulator_only(tmp_path):
+    """A copy of the package, edited file by file: the job's fingerprint follows what it runs."""
+    copy = tmp_path / "carfollow"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    data = tiny_dataset(tmp_path)
+    cfg = compose_train(["model=ddpg_vrt", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs"])
+    first = job_fingerprint(cfg, package=copy)
+    assert first["code"]["of"] == "ddpg"
+    assert len(first["code"]["modules"]) == len(fingerprint.closure(job_modules("ddpg"))) > 10
+    assert "carfollow/sim/simulator.py" in first["code"]["modules"]
+
+    for rel in ("traffic/ring.py", "sumo/control.py", "models/idm.py", "sim/chain.py"):
+        with open(copy / rel, "a") as f:
+            f.write("\n# an edit that cannot change a DDPG fit\n")
+    assert job_fingerprint(cfg, package=copy) == first
+
+    with open(copy / "sim" / "simulator.py", "a") as f:
+        f.write("\n# an edit of the simulator\n")
+    edited = job_fingerprint(cfg, package=copy)
+    assert edited["code"]["version"] != first["code"]["version"]
+    (line,) = fingerprint.changes(first, edited)
+    assert line.startswith("code of ddpg: ") and "carfollow/sim/simulator.py changed" in line
+    assert "models/ddpg" not in line  # names only the file that changed
+
+
+def test_a_fingerprint_of_the_whole_package_code_is_refused_naming_the_code(tmp_path):
+    """A job recorded by an older version (its code: one string over the whole package) is not
+    reused: it is refused like any other change, the message naming the code."""
+    data = tiny_dataset(tmp_path)
+    cfg = compose_train(["model=zero", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs"])
+    fresh = job_fingerprint(cfg)
+    old = {**fresh, "code": "0.1.0+0123456789ab"}
+    folder = tmp_path / "job"
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps({"fingerprint": old}))
+    with pytest.raises(RuntimeError, match=r"(?s)what changed:\n  code of zero: 0\.1\.0\+0123456789ab \(the whole "
+                                           r"package.*\) -> 0\.1\.0\+[0-9a-f]{12} \(\d+ modules\).*force=true"):
+        fingerprint.changed_job(folder, fresh)
+    assert fingerprint.changed_job(folder, fresh, redo=True)
+    (folder / "metrics.json").write_text(json.dumps({"fingerprint": fresh}))
+    assert not fingerprint.changed_job(folder, fresh)
