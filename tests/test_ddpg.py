@@ -516,6 +516,38 @@ def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
         assert torch.equal(payload["state"]["actor"]["out.bias"].flatten(), kept[tr.layout.actor_cols][-1:])
 
 
+#: Per agent and episode, the spacing RMSPE each split scores, built so that every split prefers
+#: another episode: the selection slice (holdout), the validation periods, the calibration periods.
+SCRIPTED = {"holdout": [[0.5, 0.2, 0.4, 0.3], [0.3, 0.4, 0.6, 0.1]],
+            "validation": [[0.4, 0.5, 0.1, 0.6], [0.2, 0.6, 0.5, 0.7]],
+            "calibration": [[0.1, 0.6, 0.5, 0.4], [0.6, 0.1, 0.3, 0.5]]}
+
+
+def test_honest_selection_keeps_the_episode_best_on_the_slice_not_on_validation_or_calibration(data, tmp_path):
+    """The trainer's own scores replaced by scripted ones where the slice, validation and
+    calibration disagree: the honest rule (the default) must keep the slice's best episode."""
+    tr = trainer(data, ["a", "c"], tmp_path, episodes=4, holdout=0.4)
+    episode = iter(range(4))
+
+    def scripted(policy):
+        e = next(episode)
+        return {split: [{"spacing_rmspe": rows[k][e], "speed_rmspe": rows[k][e], "collisions": 0, "periods": 2}
+                        for k in range(2)] for split, rows in SCRIPTED.items()}
+
+    tr._score = scripted
+    snapshots = []
+    tr.on_episode = lambda t, ep: snapshots.append(t.learner.params.clone())
+    tr.run(resume=False)
+    best = {split: [min(range(4), key=rows[k].__getitem__) + 1 for k in range(2)] for split, rows in SCRIPTED.items()}
+    assert best == {"holdout": [2, 4], "validation": [3, 1], "calibration": [1, 2]}  # the case disagrees
+    for k in range(2):
+        assert tr.choices(k)["honest"] == best["holdout"][k]
+        payload = tr.policy_payload(k)
+        assert payload["selection"]["rule"] == "honest" and payload["selection"]["episode"] == best["holdout"][k]
+        kept = snapshots[best["holdout"][k] - 1][k]
+        assert torch.equal(payload["state"]["actor"]["out.bias"].flatten(), kept[tr.layout.actor_cols][-1:])
+
+
 def test_bad_config_is_rejected_with_the_key_named(data, tmp_path):
     with pytest.raises(ValueError, match="reward"):
         trainer(data, ["a"], tmp_path, reward="distance")

@@ -148,8 +148,10 @@ def test_fit_saves_checkpoints_that_load_as_policies(tmp_path):
     assert payload["kind"] == "idm" and payload["param_names"] == list(PARAM_NAMES) and len(payload["runs"]) == 2
     policy = load_policy(paths["a"])
     assert isinstance(policy, IDMPolicy) and policy.params.shape == (1, 6)
-    np.testing.assert_allclose(policy.params[0].numpy(), payload["runs"][int(np.argmin(
-        [r["fitness"] for r in payload["runs"]]))]["params"])
+    # the run kept is the one best on the selection slice (one of the two calibration periods)
+    on_slice = payload["selection"]["runs_on_slice"]
+    assert payload["selection"]["holdout_periods"] == 1 and len(on_slice["fitness"]) == 2
+    np.testing.assert_allclose(policy.params[0].numpy(), payload["runs"][int(np.argmin(on_slice["fitness"]))]["params"])
     assert any((tmp_path / "tb" / "a").iterdir())  # TensorBoard events per driver
     # An existing checkpoint is kept unless forced.
     stamp = paths["a"].stat().st_mtime_ns
@@ -158,6 +160,39 @@ def test_fit_saves_checkpoints_that_load_as_policies(tmp_path):
     fit_idm(replace(task, force=True))
     assert paths["a"].stat().st_mtime_ns != stamp
     assert load_checkpoint(paths["b"])["config_yaml"] == "model: idm"
+
+
+AGGRESSIVE = (25.0, 0.8, 2.0, 2.5, 4.0, 1.5)
+CAUTIOUS = (14.0, 2.2, 0.9, 1.2, 4.0, 4.0)
+
+
+def test_the_run_kept_is_the_best_on_the_slice_not_on_calibration_fitness_or_validation(tmp_path, monkeypatch):
+    """A driver whose fit periods are one IDM, whose selection slice is another and whose
+    validation periods a third; the GA scripted to return one run of each law, the run of the
+    fit periods' law with the lowest calibration fitness. The slice's law must be kept."""
+    import carfollow.models.calibrate_ga as ga
+
+    fit_part = known_idm_periods(TRUE, n_periods=4, seed=0, driver="a")
+    held = [replace(p, period="slice") for p in known_idm_periods(AGGRESSIVE, n_periods=1, seed=1, driver="a")]
+    val = [replace(p, period=f"v{i}", split="validation")
+           for i, p in enumerate(known_idm_periods(CAUTIOUS, n_periods=2, seed=2, driver="a"))]
+    scripted = [(TRUE, 0.001), (AGGRESSIVE, 0.2), (CAUTIOUS, 0.3)]  # (params, calibration fitness)
+
+    def fake_calibrate(periods, cfg, seed, progress=False, desc=""):
+        assert [p.period for p in periods] == ["p0", "p1", "p2", "p3"]  # the GA sees the fit part only
+        runs = [ga.RunResult(seed + r, np.array(params), f, f, 0, 1, [f], [f]) for r, (params, f) in enumerate(scripted)]
+        return min(runs, key=lambda r: r.fitness), runs
+
+    monkeypatch.setattr(ga, "calibrate", fake_calibrate)
+    task = FitTask(model=IDMConfig(runs=3), data=Dataset(fit_part + held + val), drivers=["a"], seed=0,
+                   out_dir=tmp_path, log_dir=tmp_path / "tb", progress=False, selection_holdout=0.2)
+    payload = load_checkpoint(fit_idm(task)["a"])
+    on_slice = payload["selection"]["runs_on_slice"]["fitness"]
+    val_fitness = SpacingObjective(val, task.model)(np.array([p for p, _ in scripted]))[0]
+    # the case disagrees: calibration fitness prefers run 0, the slice run 1, validation run 2
+    assert (int(np.argmin([f for _, f in scripted])), int(np.argmin(on_slice)), int(np.argmin(val_fitness))) == (0, 1, 2)
+    np.testing.assert_array_equal(payload["state"]["params"][0].numpy(), AGGRESSIVE)
+    assert payload["fitness"] == 0.2
 
 
 @pytest.mark.parametrize("models_innermost", [False, True])

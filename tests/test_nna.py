@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from carfollow.data import Dataset, Period, PeriodBatch
-from carfollow.models import FitTask, load_policy
+from carfollow.models import FitTask, driver_seed, load_policy
 from carfollow.models.nna import MLPPolicy, NNaConfig, fit, observed_windows, train_nets, training_samples
 from carfollow.sim import simulate
 
@@ -100,3 +100,45 @@ def test_bad_settings_are_clear_errors():
     periods = law_periods(2, 0, n=50)
     with pytest.raises(ValueError, match="target"):
         train_nets([periods], [0], NNaConfig(target="recorded"))
+
+
+class OppositeLaw(LinearLaw):
+    """The known law with its sign flipped: a driver the fit periods' law predicts badly."""
+
+    def act(self, states, memory):
+        acc, _ = super().act(states, memory)
+        return -acc, None
+
+
+def relabel(periods, split, first):
+    return [replace(p, period=f"p{first + i}", split=split) for i, p in enumerate(periods)]
+
+
+def acceleration_mse(policy, periods):
+    x, y = training_samples(periods, policy.history, "auto")
+    with torch.no_grad():
+        return float(((policy.predict(torch.as_tensor(x, dtype=torch.float32)[None])[0]
+                       - torch.as_tensor(y, dtype=torch.float32)) ** 2).mean())
+
+
+def test_early_stopping_is_on_the_selection_slice_not_on_validation_or_training(tmp_path):
+    """Fit and validation periods follow one law, the selection slice (the last calibration
+    period) its opposite: the slice's error rises as training goes on while the others fall, so
+    the fit must stop ``patience`` epochs after an early best and keep that epoch."""
+    fit_part = relabel(law_periods(3, 1, "a", n=200), "calibration", 0)
+    held = relabel(law_periods(1, 2, "a", n=200, law=OppositeLaw()), "calibration", 3)
+    val = relabel(law_periods(2, 3, "a", n=200), "validation", 4)
+    cfg = NNaConfig(epochs=40, patience=3, batch_size=64, hidden=8)
+    task = FitTask(model=cfg, data=Dataset(fit_part + held + val), drivers=["a"], seed=0, out_dir=tmp_path,
+                   log_dir=tmp_path / "tb", progress=False, selection_holdout=0.25)
+    path = fit(task)["a"]
+    log = torch.load(path, weights_only=True)["training"]
+    assert log["epochs"] == log["best_epoch"] + cfg.patience < cfg.epochs
+    kept = load_policy(path)
+    assert acceleration_mse(kept, held) == pytest.approx(log["best_holdout_mse"], rel=1e-5)  # scored on the slice
+    # the case disagrees: trained on to the end, the network is better on validation, worse on the slice
+    net, full_log = train_nets([fit_part], [driver_seed(0, "a")], cfg)
+    assert full_log[0]["epochs"] == cfg.epochs
+    last = MLPPolicy(net, cfg.history, cfg.action_bound)
+    assert acceleration_mse(last, val) < 0.5 * acceleration_mse(kept, val)
+    assert acceleration_mse(last, held) > 1.5 * acceleration_mse(kept, held)

@@ -3,10 +3,11 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 
 from carfollow.data import Dataset, Period, PeriodBatch
-from carfollow.models import FitTask, load_policy
+from carfollow.models import FitTask, driver_seed, load_policy
 from carfollow.models.nets import generators
 from carfollow.models.rnn import RNNConfig, RNNNet, RNNPolicy, clip_per_model, fit, spacing_loss, train_rnns
 from carfollow.sim import simulate
@@ -77,3 +78,59 @@ def test_fit_is_reproducible_and_round_trips(tmp_path):
     roll = simulate(policy, PeriodBatch.from_periods(data.select("a").periods))
     assert torch.isfinite(roll.spacing).all() and roll.acceleration.abs().max() <= 3.0
     assert any((tmp_path / "one" / "tb" / "b").iterdir())
+
+
+class Law:
+    """a = k_dv dv + k_s (S - h v - s0), clipped to +-2.5 (a sign flip makes an unfollowable driver)."""
+
+    history = 1
+
+    def __init__(self, k_dv, k_s, h=1.5, s0=5.0):
+        self.k = (k_dv, k_s, h, s0)
+
+    def initial_memory(self, batch_shape, like):
+        return None
+
+    def act(self, states, memory):
+        v, dv, S = states[..., -1, 0], states[..., -1, 1], states[..., -1, 2]
+        k_dv, k_s, h, s0 = self.k
+        return (k_dv * dv + k_s * (S - h * v - s0)).clamp(-2.5, 2.5), None
+
+
+def law_periods(n_periods, seed, split, first, law, n=150):
+    rng = np.random.default_rng(seed)
+    stubs = []
+    for i in range(n_periods):
+        v = leader_profile(rng, n)
+        stubs.append(Period("a", f"p{first + i}", split, v, np.full(n, v[0]), np.full(n, 5 + 1.5 * v[0] + rng.uniform(-3, 5))))
+    roll = simulate(law, PeriodBatch.from_periods(stubs, dtype=torch.float64))
+    return [replace(p, v_follower=roll.speed[0, i].numpy().copy(), spacing=roll.spacing[0, i].numpy().copy())
+            for i, p in enumerate(stubs)]
+
+
+def loss_on(policy, periods):
+    with torch.no_grad():
+        return float(spacing_loss(simulate(policy, PeriodBatch.from_periods(periods)), 0.1)[0])
+
+
+def test_early_stopping_is_on_the_selection_slice_not_on_validation_or_training(tmp_path):
+    """Fit and validation periods follow one law, the selection slice (the last calibration
+    period) its opposite: the fit must stop ``patience`` epochs after the slice's best epoch,
+    long before the validation loss stops falling, and keep that epoch."""
+    fit_part = law_periods(3, 1, "calibration", 0, Law(0.5, 0.08))
+    held = law_periods(1, 2, "calibration", 3, Law(-0.5, -0.08))
+    val = law_periods(2, 3, "validation", 4, Law(0.5, 0.08))
+    cfg = RNNConfig(hidden=8, epochs=30, patience=3, batch_periods=0, lr=3e-3)
+    task = FitTask(model=cfg, data=Dataset(fit_part + held + val), drivers=["a"], seed=0, out_dir=tmp_path,
+                   log_dir=tmp_path / "tb", progress=False, selection_holdout=0.25)
+    path = fit(task)["a"]
+    log = torch.load(path, weights_only=True)["training"]
+    assert log["epochs"] == log["best_epoch"] + cfg.patience < cfg.epochs
+    kept = load_policy(path)
+    assert loss_on(kept, held) == pytest.approx(log["best_holdout_loss"], rel=1e-4)  # scored on the slice
+    # the case disagrees: trained on to the end, the RNN is better on validation, worse on the slice
+    net, full_log = train_rnns([fit_part], [driver_seed(0, "a")], cfg)
+    assert full_log[0]["epochs"] == cfg.epochs
+    last = RNNPolicy(net, cfg.action_bound)
+    assert loss_on(last, val) < 0.5 * loss_on(kept, val)
+    assert loss_on(last, held) > 2 * loss_on(kept, held)
