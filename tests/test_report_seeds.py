@@ -3,7 +3,10 @@ Figure 7 on pooled data, and the collisions table (each was seed 0's alone on th
 
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
 import numpy as np
+import pytest
+from matplotlib.container import BarContainer
 
 from carfollow.report import seeds as S
 from carfollow.report.figures import _seed_range, fig7_errors, floor_label
@@ -66,7 +69,7 @@ def test_the_collisions_table_sums_every_seed_intra_and_inter():
     assert S.inter_collisions({"collisions": {"validation": 0}}) is None
 
 
-def test_figure_7_of_a_pooled_driver_draws_the_seeds_range(tmp_path):
+def test_figure_7_of_a_pooled_driver_draws_the_seeds_range(tmp_path, monkeypatch):
     def seed(v):
         return {"intra": {"pooled": {"spacing_rmspe": v, "speed_rmspe": v / 4}}, "checkpoints": {}}
 
@@ -75,9 +78,34 @@ def test_figure_7_of_a_pooled_driver_draws_the_seeds_range(tmp_path):
     assert _seed_range(models["ddpg_s"], "spacing_rmspe") == (np.mean([4.441, 0.400, 0.439]), 0.400, 4.441)
     assert _seed_range(models["idm"], "speed_rmspe") == (np.mean([0.361, 0.362, 0.360]) / 4, 0.360 / 4, 0.362 / 4)
     results = {"models": models, "comparison": {"unit": "period", "seeds": ["0", "1", "2"], "ci": {"idm": {}}},
-               "floors": {"zero_acceleration": {"label": "Zero acc.", **seed(2.122)}}}
+               "floors": {"zero_acceleration": {"label": "Zero acc.", **seed(2.122)},
+                          "oracle": {"label": "Oracle", **seed(0.300)}}}
+    figures, close = [], plt.close
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure open to read what it draws
     path = fig7_errors(results, tmp_path / "fig7.png")
-    assert path.stat().st_size > 10_000
+    (fig,) = figures
+    try:
+        assert path.exists() and "mean over 3 seeds" in fig.get_suptitle()
+        # per panel: spacing, then speed (= spacing / 4 here); zero acceleration (2.122) lies off the
+        # capped spacing axis: named in the legend, not drawn
+        panels = [(1.0, "Zero acc. 2.122 (off scale)", [0.3]), (0.25, "Zero acc. 0.530", [0.075, 2.122 / 4])]
+        for ax, (scale, zero, drawn) in zip(fig.axes, panels, strict=True):
+            (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
+            assert [t.get_text() for t in ax.get_xticklabels()] == ["DDPGs", "IDM"]
+            heights = [r.get_height() for r in bars.patches]
+            assert heights == pytest.approx([scale * np.mean([4.441, 0.400, 0.439]), scale * np.mean([0.361, 0.362, 0.360])])
+            # whiskers from the lowest to the highest seed, one vertical segment per bar
+            whiskers = bars.errorbar.lines[2][0].get_segments()
+            assert [y for w in whiskers for y in (w[0][1], w[1][1])] == pytest.approx(
+                [scale * 0.400, scale * 4.441, scale * 0.360, scale * 0.362])
+            legend = [t.get_text() for t in ax.get_legend().get_texts()]
+            assert "pooled driver" in legend and f"Oracle {scale * 0.3:.3f}" in legend and zero in legend
+            lines = sorted(line.get_ydata()[0] for line in ax.lines  # the reference rows (caps are unlabelled)
+                           if not line.get_label().startswith("_") and len(line.get_ydata()))
+            assert lines == pytest.approx(drawn)
+    finally:
+        for f in figures:
+            close(f)
 
 
 def test_figure_7_names_a_reference_row_that_lies_off_its_axis():

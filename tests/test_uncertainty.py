@@ -71,6 +71,19 @@ def test_paired_test_is_scipys_wilcoxon_and_drops_zero_differences():
     assert got["median_difference"] < 0
 
 
+@pytest.mark.parametrize("p, adjusted", [
+    # sorted 0.005, 0.01, 0.03, 0.04 -> 4 x 0.005, 3 x 0.01, 2 x 0.03, max(0.06, 1 x 0.04); input order
+    ([0.01, 0.04, 0.03, 0.005], [0.03, 0.06, 0.06, 0.02]),
+    # NaN is left out of the family (m = 3) and stays NaN
+    ([0.2, np.nan, 0.3, 0.01], [0.4, np.nan, 0.4, 0.03]),
+    # capped at 1; the running maximum keeps a larger p's adjusted value at least the smaller's
+    ([0.5, 0.6], [1.0, 1.0]),
+    ([0.02, 0.02, 0.5], [0.06, 0.06, 0.5]),
+])
+def test_holm_adjusts_by_its_step_down_definition(p, adjusted):
+    np.testing.assert_allclose(U.holm(p), adjusted, rtol=1e-12)
+
+
 def test_identical_models_are_not_distinguishable_and_the_table_is_holm_corrected():
     drivers = [f"D{i}" for i in range(10)]
     base = {d: 0.1 + 0.01 * i for i, d in enumerate(drivers)}
@@ -87,5 +100,9 @@ def test_identical_models_are_not_distinguishable_and_the_table_is_holm_correcte
     assert rows["worse_model"]["verdict"] == "better"   # DDPGvRT is lower than it
     assert rows["better_model"]["verdict"] == "worse"
     assert rows["noise"]["verdict"] == "not distinguishable"
-    np.testing.assert_allclose([rows[m]["p_holm"] for m in rows], U.holm([rows[m]["p"] for m in rows]))
+    # exact two-sided p of 10 differences of one sign: 2 / 2^10; Holm over the family of 4 by hand:
+    # sorted p 2/1024, 2/1024, 0.846, 1 times 4, 3, 2, 1, running maximum, capped at 1
+    assert rows["worse_model"]["p"] == rows["better_model"]["p"] == pytest.approx(2 / 2**10)
+    assert {m: rows[m]["p_holm"] for m in rows} == pytest.approx(
+        {"same": 1.0, "worse_model": 4 * 2 / 2**10, "better_model": 4 * 2 / 2**10, "noise": 1.0})
     assert U.paired_comparisons(per_unit, "absent") == []
