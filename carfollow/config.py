@@ -113,7 +113,8 @@ class TrainConfig:
     from other settings, data or code; a job whose inputs match is reused either way
     (``carfollow.reproduce`` sets it)."""
     progress: bool = True
-    """Show progress bars."""
+    """Show progress bars. Long stages (a DDPG episode, a GA, NNa/RNN training) also log their
+    progress (done, rate, ETA) at most every 30 s whatever this says (:mod:`carfollow.progress`)."""
     tweaks: str = ""
     """Per-kind settings laid over the model config, as a YAML mapping, e.g.
     ``'{ddpg: {episodes: 8}, idm: {runs: 3}}'``: lets one sweep over several model kinds carry
@@ -174,7 +175,8 @@ class ReproduceConfig:
     figure8_models: list[str] = field(default_factory=lambda: ["ddpg_vrt", "idm", "rnn"])
     """Models drawn against the observed trajectories in Figure 8."""
     progress: bool = True
-    """Progress bars in the calibration jobs."""
+    """Progress bars in the calibration jobs (their log lines within long stages are written
+    either way, at most every 30 s: :mod:`carfollow.progress`)."""
     overwrite: bool = False
     """Write into an output folder that holds the report of another run (other settings or
     data); without it such a folder is refused."""

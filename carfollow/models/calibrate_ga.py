@@ -17,7 +17,7 @@ import logging
 import math
 import multiprocessing as mp
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +32,7 @@ from pymoo.problems.static import StaticProblem
 from tqdm.auto import tqdm
 
 from ..data.dataset import Period, PeriodBatch
+from ..progress import RateLog
 from ..sim.metrics import squared_error_sum
 from ..sim.simulator import simulate
 from .checkpoint import save_checkpoint
@@ -286,21 +287,37 @@ def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bo
     seeds = [seed + r for r in range(cfg.runs)]
     groups = [seeds[i:i + cfg.lockstep] for i in range(0, cfg.runs, cfg.lockstep)]
     results: list[RunResult] = []
+    def best() -> str:
+        return f"best fitness {min(r.fitness for r in results):.4f}" if results else ""
+
     if cfg.workers > 1 and len(groups) > 1:
         bar = tqdm(total=cfg.runs, desc=desc, unit="run", disable=not progress, leave=False)
+        tick = RateLog(log, f"{desc}: GA", cfg.runs, "runs")
         with ProcessPoolExecutor(min(cfg.workers, len(groups)), mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker) as pool:
-            for done in as_completed([pool.submit(run_group, periods, cfg, g) for g in groups]):
-                group = done.result()
-                results.extend(group)
-                bar.update(len(group))
-                bar.set_postfix(best=f"{min(r.fitness for r in results):.4f}", refresh=False)
+            pending = {pool.submit(run_group, periods, cfg, g) for g in groups}
+            while pending:  # woken at least every tick.every seconds to log, even while no group ends
+                finished, pending = wait(pending, timeout=max(tick.every, 1.0), return_when=FIRST_COMPLETED)
+                for done in finished:
+                    group = done.result()
+                    results.extend(group)
+                    bar.update(len(group))
+                    bar.set_postfix(best=f"{min(r.fitness for r in results):.4f}", refresh=False)
+                tick(len(results), best)
     else:
         bar = tqdm(total=cfg.runs * cfg.max_generations, desc=desc, unit="gen", disable=not progress, leave=False)
+        # run-generations: a run that stalls early takes the ones it leaves off the total
+        tick = RateLog(log, f"{desc}: GA of {cfg.runs} run(s)", cfg.runs * cfg.max_generations, "run-generations",
+                       upper_bound=True)
+        advanced = 0
 
         def advance(n_runs: int, saved: int) -> None:
+            nonlocal advanced
             bar.total -= saved
             bar.update(n_runs)
+            tick.total -= saved
+            advanced += n_runs
+            tick(advanced, best)
 
         for g in groups:
             results.extend(run_group(periods, cfg, g, advance))

@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..data.dataset import Period, forward_difference
+from ..progress import RateLog
 from ..runtime import check_fits_memory
 from .batched_fit import fit_batched
 from .nets import BatchedMLP, KeepBest, generators, scale_states
@@ -174,6 +175,11 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
     running = torch.zeros(M)
     logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_mse": math.nan, "train_mse": math.nan} for _ in range(M)]
     bar = tqdm(total=total, desc=desc, unit="step", disable=not progress, leave=False)
+    tick = RateLog(log, f"{desc}: {M} network(s)", total, "updates", upper_bound=True)  # early stopping ends it sooner
+
+    def where() -> str:
+        return f"{max(epoch)} epoch(s) done, {sum(done)}/{M} stopped early or finished"
+
     step = 0
     while not all(done) and step < total:
         idx = torch.stack([s.take(B) for s in streams])  # (M, B)
@@ -186,6 +192,7 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
         running += per_model.detach()
         step += 1
         bar.update(1)
+        tick(step, where)
         ends = [m for m in range(M) if not done[m] and step % steps_per_epoch[m] == 0]
         if not ends:
             continue

@@ -28,6 +28,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ..data.dataset import Period, PeriodBatch
+from ..progress import RateLog
 from ..sim.metrics import masked_mse, pooled_rmspe
 from ..sim.simulator import simulate
 from .batched_fit import fit_batched
@@ -182,6 +183,11 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
     logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_loss": math.nan, "train_loss": math.nan}
             for _ in range(M)]
     bar = tqdm(total=total, desc=desc, unit="update", disable=not progress, leave=False)
+    tick = RateLog(log, f"{desc}: {M} RNN(s)", total, "updates", upper_bound=True)  # early stopping ends it sooner
+
+    def where() -> str:
+        return f"{max(epoch)} epoch(s) done, {sum(done)}/{M} stopped early or finished"
+
     step = 0
     while not all(done) and step < total:
         idx = torch.stack([s.take(k) for s in streams])
@@ -194,6 +200,7 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
         running += per_model.detach()
         step += 1
         bar.update(1)
+        tick(step, where)
         ends = [m for m in range(M) if not done[m] and step % steps_per_epoch[m] == 0]
         if not ends:
             continue

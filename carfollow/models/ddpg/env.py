@@ -77,6 +77,8 @@ class ReplayEnv:
         traces = [_trace([self.periods[k][i] for i in orders[k]], self.reward_kind, self.floor)
                   for k in range(self.K)]
         self.lengths = torch.tensor([len(tr) for tr, _, _ in traces], dtype=torch.long)
+        # steps each agent takes in the episode unless a collision ends a period early: len - 1 a period
+        self.planned_steps = torch.tensor([len(tr) - int(tr[:, IS_LAST].sum()) for tr, _, _ in traces], dtype=torch.long)
         L = int(self.lengths.max()) + 1  # idle agents read (harmlessly) one padding sample
         data = np.zeros((self.K, L, N_CHANNELS))
         next_start = np.zeros((self.K, L), dtype=np.int64)

@@ -31,6 +31,7 @@ import torch
 
 from ...data.dataset import Dataset, Period
 from ...ledger import exclusive
+from ...progress import RateLog
 from ...sim.scoring import score_stacked
 from ..checkpoint import load_checkpoint, save_checkpoint
 from ..nets import STATE_SCALE
@@ -282,8 +283,19 @@ class BatchTrainer:
         # them then, not on every step (each recomputation costs a few host syncs).
         m = self._masks()
         part = self._compact(None, m)
+        # the agents step in lockstep: the episode lasts as many steps as its longest trace (fewer
+        # where collisions end periods early)
+        tick = RateLog(log, f"{cfg.name} x{K} episode {self.episodes_done + 1}/{cfg.episodes}",
+                       int(env.planned_steps.max()), "steps", upper_bound=True)
+        step = 0
+
+        def agent_steps() -> str:
+            return f"{int((self.steps - steps0).sum())} agent-steps"
+
         with torch.no_grad():
             while m.any_act:
+                tick(step, agent_steps)  # steps done before this one
+                step += 1
                 s, ex = env.state, env.extra
                 draws = explore.take(m.act_long)
                 x = noise.step(draws[:, 1])  # idle agents' noise is reset before they act again
