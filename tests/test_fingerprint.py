@@ -52,29 +52,41 @@ def test_a_ddpg_job_runs_the_simulator_and_data_layers_but_not_traffic_sumo_or_o
         assert not any(m == foreign or m.startswith(foreign + ".") for m in modules), foreign
 
 
-def test_ddpg_job_fingerprint_changes_with_the_simulator_only(tmp_path):
-    """A copy of the package, edited file by file: the job's fingerprint follows what it runs."""
+@pytest.fixture
+def ddpg_job(tmp_path):
+    """A copy of the package (edited by the tests, file by file) and a DDPGvRT job's config."""
     copy = tmp_path / "carfollow"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
     data = tiny_dataset(tmp_path)
     cfg = compose_train(["model=ddpg_vrt", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs"])
+    return copy, cfg
+
+
+def append(path: Path, text: str) -> None:
+    with open(path, "a") as f:
+        f.write(f"\n# {text}\n")
+
+
+def test_edits_of_traffic_sumo_report_or_another_kind_do_not_refit_a_ddpg_job(ddpg_job):
+    copy, cfg = ddpg_job
     first = job_fingerprint(cfg, package=copy)
     assert first["code"]["of"] == "ddpg"
     assert len(first["code"]["modules"]) == len(fingerprint.closure(job_modules("ddpg"))) > 10
-    assert "carfollow/sim/simulator.py" in first["code"]["modules"]
-
-    for rel in ("traffic/ring.py", "sumo/control.py", "models/idm.py", "sim/chain.py"):
-        with open(copy / rel, "a") as f:
-            f.write("\n# an edit that cannot change a DDPG fit\n")
+    for rel in ("traffic/ring.py", "traffic/__init__.py", "sumo/control.py", "sumo/__init__.py", "report/figures.py",
+                "models/idm.py", "models/rnn.py", "sim/chain.py", "reproduce.py"):
+        append(copy / rel, "an edit that cannot change a DDPG fit")
     assert job_fingerprint(cfg, package=copy) == first
 
-    with open(copy / "sim" / "simulator.py", "a") as f:
-        f.write("\n# an edit of the simulator\n")
+
+def test_an_edit_of_the_simulator_refits_a_ddpg_job_naming_the_file(ddpg_job):
+    copy, cfg = ddpg_job
+    first = job_fingerprint(cfg, package=copy)
+    assert "carfollow/sim/simulator.py" in first["code"]["modules"]
+    append(copy / "sim" / "simulator.py", "an edit of the simulator")
     edited = job_fingerprint(cfg, package=copy)
     assert edited["code"]["version"] != first["code"]["version"]
     (line,) = fingerprint.changes(first, edited)
-    assert line.startswith("code of ddpg: ") and "carfollow/sim/simulator.py changed" in line
-    assert "models/ddpg" not in line  # names only the file that changed
+    assert line.startswith("code of ddpg: ") and line.endswith("; carfollow/sim/simulator.py changed")  # that file only
 
 
 def test_a_fingerprint_of_the_whole_package_code_is_refused_naming_the_code(tmp_path):
