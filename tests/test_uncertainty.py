@@ -89,3 +89,73 @@ def test_identical_models_are_not_distinguishable_and_the_table_is_holm_correcte
     assert rows["noise"]["verdict"] == "not distinguishable"
     np.testing.assert_allclose([rows[m]["p_holm"] for m in rows], U.holm([rows[m]["p"] for m in rows]))
     assert U.paired_comparisons(per_unit, "absent") == []
+
+
+def _crossed(D=12, seed=0):
+    """An inter-driver matrix with calibration-driver and target-driver effects (the target
+    drivers' spread is the larger), the diagonal set far off (intra-driver, never counted)."""
+    rng = np.random.default_rng(seed)
+    rows, cols = rng.normal(0, 0.02, D), rng.normal(0, 0.08, D)
+    m = 0.3 + rows[:, None] + cols[None, :] + rng.normal(0, 0.005, (D, D))
+    np.fill_diagonal(m, 9.0)
+    return m
+
+
+def test_the_two_way_bootstrap_resamples_targets_too_and_is_wider_than_rows_only():
+    m = _crossed()
+    got = U.matrix_ci(m, seed=1)
+    off = U.off_diagonal(m)
+    assert got["mean"] == pytest.approx(off.mean()) and got["median"] == pytest.approx(np.median(off))
+    assert got["n"] == 12 and got["method"] == "BCa" and got["low"] < got["mean"] < got["high"]
+    # rows only (each calibration driver's mean over the others, the drivers resampled): the target
+    # drivers' spread averages out inside every row, so that interval is far too narrow
+    rows_only = U.mean_ci([np.delete(m[i], i).mean() for i in range(12)], seed=1)
+    assert rows_only["mean"] == pytest.approx(got["mean"])
+    assert got["high"] - got["low"] > 2 * (rows_only["high"] - rows_only["low"]), (got, rows_only)
+    # it is scipy's bootstrap over driver indices with a statistic indexing the matrix
+    def stat(idx):
+        idx = np.asarray(idx, dtype=int)
+        sub, keep = m[np.ix_(idx, idx)], idx[:, None] != idx[None, :]
+        return sub[keep].mean()
+    ref = stats.bootstrap((np.arange(12),), stat, vectorized=False, n_resamples=U.N_RESAMPLES, method="BCa",
+                          rng=np.random.default_rng(1)).confidence_interval
+    # (the same resamples; BCa's bias term can differ by float rounding between scipy's two paths)
+    assert (got["low"], got["high"]) == (pytest.approx(ref.low, rel=1e-4), pytest.approx(ref.high, rel=1e-4))
+
+
+def test_the_two_way_bootstrap_leaves_out_undefined_cells_and_small_matrices():
+    m = _crossed(6)
+    m[0, 3] = np.nan
+    got = U.matrix_ci(m)
+    assert got["undefined"] == 1 and got["mean"] == pytest.approx(np.nanmean(U.off_diagonal(m)))
+    assert np.isfinite(got["low"]) and np.isfinite(got["high"])
+    two = U.matrix_ci([[0.0, 0.2], [0.4, 0.0]])
+    assert two["mean"] == pytest.approx(0.3) and np.isnan(two["low"])  # two drivers: no interval
+    with pytest.raises(ValueError, match="square"):
+        U.matrix_ci(np.zeros((2, 3)))
+
+
+def test_all_pairs_is_the_whole_family_holm_corrected_and_reads_from_either_side():
+    drivers = [f"D{i}" for i in range(10)]
+    base = {d: 0.1 + 0.01 * i for i, d in enumerate(drivers)}
+    per_unit = {"ddpg_vrt": {d: v + 0.05 for d, v in base.items()}, "idm": base,
+                "rnn": {d: v + 0.02 + 0.001 * i for i, (d, v) in enumerate(base.items())}}
+    rows = U.all_pairs(per_unit)
+    assert [(r["a"], r["b"]) for r in rows] == [("ddpg_vrt", "idm"), ("ddpg_vrt", "rnn"), ("idm", "rnn")]
+    idm_rnn = rows[2]  # a pair without DDPGvRT: IDM lower than RNN on every driver
+    assert idm_rnn["p"] == pytest.approx(2 / 2 ** 10) and idm_rnn["verdict"] == "better"
+    assert idm_rnn["mean_difference"] == pytest.approx(-np.mean([0.02 + 0.001 * i for i in range(10)]))
+    np.testing.assert_allclose([r["p_holm"] for r in rows], U.holm([r["p"] for r in rows]))
+    assert all(r["p_holm"] == pytest.approx(3 * 2 / 2 ** 10) for r in rows)  # three equal p: each x 3
+    flipped = U.from_side(idm_rnn, "rnn")
+    assert (flipped["a"], flipped["b"], flipped["verdict"]) == ("rnn", "idm", "worse")
+    assert flipped["mean_difference"] == pytest.approx(-idm_rnn["mean_difference"])
+    assert flipped["signed_rank_sum"] == -idm_rnn["signed_rank_sum"]
+    with pytest.raises(ValueError, match="not in the pair"):
+        U.from_side(idm_rnn, "ddpg_vrt")
+
+
+def test_mean_ci_reports_the_median_of_skewed_values():
+    x = [0.97, 1.1, 1.3, 1.2, 1.05, 12.4]  # one diverged driver drags the mean
+    got = U.mean_ci(x)
+    assert got["median"] == pytest.approx(np.median(x)) and got["median"] < got["mean"]
