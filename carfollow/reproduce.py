@@ -15,8 +15,9 @@ when they changed, see :mod:`carfollow.fingerprint`):
    all drivers batched in one job), with the chosen launcher;
 3. validate: intra-driver scores (from the jobs), inter-driver matrices, Table 4;
    floors: the reference rows (zero acceleration; on synthetic data the generator's own law,
-   with and without its reaction delay); compare: per-driver (per-seed) values, bootstrap
-   intervals and the paired tests of DDPGvRT against every other model;
+   with and without its reaction delay, noise off and the mean of seeded noise draws); compare:
+   per-driver (per-seed) values, bootstrap intervals (two-way over drivers for the inter-driver
+   matrices) and the paired tests of every pair of models;
 4. adapt: three drivers' DDPGvRT models retrained on two other drivers and on themselves;
 5. report: figures/*.png, results.json and REPORT.md under ``reports/<profile>/``.
 """

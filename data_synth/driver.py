@@ -166,7 +166,7 @@ class DriverBank:
     def __init__(self, params: list[DriverParams], rng: np.random.Generator, dt: float = DT,
                  reaction_delay: bool = True):
         """``reaction_delay=False``: the same law acting on the current state (no ``tau_r`` delay,
-        no anticipation over it; the 0.3 s reflex latency stays), the memoryless-oracle floor of
+        no anticipation over it; the 0.3 s reflex latency stays), the memoryless reference rows of
         the report (:mod:`data_synth.policy`). The generator always uses the delayed law."""
         self.dt = dt
         self.rng = rng

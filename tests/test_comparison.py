@@ -45,17 +45,20 @@ def test_seeds_are_averaged_per_driver_before_the_bootstrap_and_the_test():
     ci = out["ci"]["ddpg_vrt"]["intra_spacing_rmspe"]
     assert ci == U.mean_ci(list(out["per_unit"]["ddpg_vrt"]["intra_spacing_rmspe"].values()), seed=0)
     assert ci["mean"] == pytest.approx(np.mean(base) + 0.01) and ci["low"] < ci["mean"] < ci["high"]
-    rows = {r["model"]: r for r in out["paired"]}
+    # every pair of models, Holm over the whole family of 3 pairs
+    assert [(r["a"], r["b"]) for r in out["paired"]] == [("ddpg_vrt", "idm"), ("ddpg_vrt", "rnn"), ("idm", "rnn")]
+    rows = {r["b"]: r for r in out["paired"] if r["a"] == "ddpg_vrt"}
     assert rows["idm"]["median_difference"] == pytest.approx(-0.03)
+    assert rows["idm"]["mean_difference"] == pytest.approx(-0.03)
     assert rows["idm"]["p"] == pytest.approx(2 / 2 ** 8)  # every driver lower: exact two-sided p
-    assert rows["idm"]["p_holm"] == pytest.approx(2 * 2 / 2 ** 8) and rows["idm"]["verdict"] == "better"
+    assert rows["idm"]["p_holm"] == pytest.approx(3 * 2 / 2 ** 8) and rows["idm"]["verdict"] == "better"
     assert rows["rnn"]["verdict"] == "not distinguishable" and rows["rnn"]["signed_rank_sum"] == pytest.approx(4.0)
     assert rows["rnn"]["statistic"] == pytest.approx(16.0)  # min(R+, R-) = min(20, 16)
     lines = conclusions({"models": models, "comparison": out})
     assert lines[0].startswith("**Partly supported**") and "lower than that of IDM" in lines[0]
     assert "comparable to that of RNN" in lines[0]
     results = {"models": models, "comparison": out, "floors": {}}
-    assert "| DDPGvRT vs IDM | 8 (8) | -0.0300 |" in paired_md(results)
+    assert "| DDPGvRT vs IDM | 8 (8) | -0.0300 | -0.0300 |" in paired_md(results)
     assert f"{ci['mean']:.3f} [{ci['low']:.3f}, {ci['high']:.3f}]" in headline_md(results)
 
 
@@ -80,10 +83,35 @@ def test_one_pooled_driver_is_paired_over_validation_periods(tmp_path):
     assert set(per["ddpg_vrt"]["period_spacing_rmspe"]) == {f"p{i}" for i in range(2, 9)}
     # the zero model's per-period values are the zero floor's (same policy, same periods)
     assert per["zero"]["period_spacing_rmspe"] == pytest.approx(floors["zero_acceleration"]["per_period"])
-    rows = {(r["model"], bool(r.get("floor"))): r for r in out["paired"]}
-    assert rows[("zero", False)]["n"] == 7 and np.isfinite(rows[("zero", False)]["p"])
-    assert rows[("zero_acceleration", True)]["statistic"] == rows[("zero", False)]["statistic"]
+    [pair] = out["paired"]
+    assert (pair["a"], pair["b"], pair["n"]) == ("ddpg_vrt", "zero", 7) and np.isfinite(pair["p"])
+    refs = {(r["a"], r["b"]): r for r in out["paired_references"]}
+    assert set(refs) == {("ddpg_vrt", "zero_acceleration"), ("zero", "zero_acceleration")}
+    assert refs[("ddpg_vrt", "zero_acceleration")]["statistic"] == pair["statistic"]
+    assert np.isnan(refs[("ddpg_vrt", "zero_acceleration")]["p_holm"])  # outside the family
     assert out["ci"]["ddpg_vrt"]["period_spacing_rmspe"]["n"] == 7
+    # the headline's pooled values (0.1 each here) do not separate them: no disagreement flagged
+    assert pair["headline_difference"] == 0 and not pair["direction_differs"]
+
+
+def test_a_pair_whose_pooled_value_and_per_period_test_disagree_says_so(tmp_path):
+    # Found on NGSIM: DDPGvRT's pooled RMSPE below RNN's while the per-period test called it worse.
+    periods = [consistent_period("pooled", f"p{i}", split="validation" if i >= 2 else "calibration", seed=i)
+               for i in range(9)]
+    ds = Dataset(periods)
+    # an IDM that is further off than zero acceleration on 6 of the 7 validation periods
+    idm = {"params": torch.tensor([30.0, 1.0, 2.0, 1.0, 4.0, 2.0]), "min_spacing": 0.1, "max_deceleration": 9.0}
+    paths = {"idm": save_checkpoint(tmp_path / "a.pt", "idm", idm), "zero": save_checkpoint(tmp_path / "z.pt", "zero", {})}
+    pooled = {"idm": 0.05, "zero": 0.1}  # as if the pooled RMSPE (long periods weigh more) ranked them the other way
+    models = {m: {"intra": {"pooled": {"spacing_rmspe": pooled[m], "speed_rmspe": 0.1}}, "checkpoints": {"pooled": str(p)}}
+              for m, p in paths.items()}
+    out = comparison_stage(ds, models, {}, seed=0)
+    [pair] = out["paired"]
+    assert pair["signed_rank_sum"] > 0  # IDM higher per period
+    assert pair["headline_difference"] == pytest.approx(-0.05) and pair["direction_differs"]
+    row = next(line for line in paired_md({"models": models, "comparison": out, "floors": {}}).splitlines()
+               if line.startswith("| IDM vs Zero acc."))
+    assert "The pooled value and the per-period test point opposite ways" in row and "(IDM lower)" in row
 
 
 def test_summaries_leave_undefined_values_out():
@@ -98,9 +126,9 @@ def test_summaries_leave_undefined_values_out():
 
 def test_the_report_says_when_no_pair_can_be_separated_after_holm():
     # 6 drivers, every difference of one sign: p = 2/64 each, Holm over 8 rows gives 0.25
-    rows = [{"model": f"m{i}", "n": 6, "nonzero": 6, "median_difference": -0.01, "statistic": 0.0,
+    rows = [{"a": "ddpg_vrt", "b": f"m{i}", "n": 6, "nonzero": 6, "median_difference": -0.01, "statistic": 0.0,
              "p": 2 / 64, "p_holm": min(1.0, 8 * 2 / 64), "verdict": "not distinguishable"} for i in range(8)]
-    results = {"models": {"ddpg_vrt": {}, **{r["model"]: {} for r in rows}},
+    results = {"models": {"ddpg_vrt": {}, **{r["b"]: {} for r in rows}},
                "comparison": {"unit": "driver", "paired": rows}, "floors": {}}
     text = paired_md(results)
     assert "No model pair can be separated at 5 % by this design" in text

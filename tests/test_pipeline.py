@@ -52,11 +52,17 @@ def test_miniature_pipeline_every_stage(tmp_path):
     d0 = sorted(drivers)[0]
     rescored = score_policy(load_policy(saved["models"]["idm"]["checkpoints"][d0]), ds.select(d0, split="validation"))
     assert saved["models"]["idm"]["intra"][d0]["spacing_rmspe"] == pytest.approx(rescored["spacing_rmspe"], rel=1e-6)
-    # floors on synthetic data, and DDPGvRT paired with every other model and each floor
-    assert set(saved["floors"]) == {"zero_acceleration", "oracle", "memoryless_oracle"}
-    rows = {row["model"]: row for row in comp["paired"]}
-    assert set(rows) == (set(cfg.models) - {"ddpg_vrt"}) | set(saved["floors"])
-    assert all(row["n"] == 4 and row["verdict"] == "not distinguishable" for row in rows.values())  # 4 drivers: p >= 0.125
+    # reference rows on synthetic data; every pair of models in one Holm family, every model against each reference
+    assert list(saved["floors"]) == ["zero_acceleration", "oracle_noise_free", "oracle", "memoryless_oracle_noise_free",
+                                     "memoryless_oracle"]
+    models = list(cfg.models)
+    assert [(row["a"], row["b"]) for row in comp["paired"]] == \
+        [(a, b) for i, a in enumerate(models) for b in models[i + 1:]]
+    assert {(row["a"], row["b"]) for row in comp["paired_references"]} == {(m, f) for m in models for f in saved["floors"]}
+    rows = comp["paired"] + comp["paired_references"]
+    assert all(row["n"] == 4 and row["verdict"] == "not distinguishable" for row in rows)  # 4 drivers: p >= 0.125
+    # inter-driver intervals: the two-way bootstrap of the seed-averaged matrix
+    assert comp["ci"]["idm"]["inter_spacing_rmspe"]["n"] == 4 and "two-way" in comp["method"]
     assert set(saved["models"]["ddpg_vrt"]["table4"]) == {"aggressive", "conservative"}
     assert {"paper", "calibration", "last", "honest"} <= set(saved["models"]["ddpg_v"]["selection"])
     assert saved["models"]["ddpg_v"]["selection"]["honest"]["kept"]  # the default protocol
@@ -87,7 +93,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     report = (tmp_path / "REPORT.md").read_text()
     for needle in ("Table 1", "Table 4", "Figure 7", "Figure 9", "Figure 10", "What this run supports",
                    "Wall time per stage", "the paper's rule (looks at validation data", "| paper |",
-                   "Paired comparison with DDPGvRT", "Oracle (true law)", "Memoryless oracle"):
+                   "Paired comparisons: every pair of models", "| IDM vs RNN |", "Generator's law, noise off",
+                   "Memoryless law, noisy (5 draws)"):
         assert needle in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig3_speed_gap.png", "fig6_training_curves.png", "fig7_validation_errors.png",

@@ -36,7 +36,9 @@ def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float
 #: Figure 7's axis stops at the errors of the models up to this RMSPE (a diverged model, or zero
 #: acceleration, would flatten every other bar); values above it are printed or named instead.
 SANE_RMSPE = 1.0
-FLOOR_STYLE = {"oracle": ("#2ca02c", "--"), "memoryless_oracle": ("#9467bd", ":"), "zero_acceleration": ("grey", "-.")}
+FLOOR_STYLE = {"oracle_noise_free": ("#2ca02c", "-"), "oracle": ("#2ca02c", "--"),
+               "memoryless_oracle_noise_free": ("#9467bd", "-"), "memoryless_oracle": ("#9467bd", ":"),
+               "zero_acceleration": ("grey", "-.")}
 
 
 def _seed_range(r: dict, metric: str) -> tuple[float, float, float]:
@@ -51,8 +53,9 @@ def floor_label(name: str, mean: float, pooled: bool) -> str:
 
 
 def fig7_errors(results: dict, path: Path) -> Path:
-    """Mean and 95 % bootstrap interval over drivers of intra- and inter-driver validation errors,
-    with the reference rows (oracle, memoryless oracle, zero acceleration) as horizontal lines. On
+    """Mean and 95 % bootstrap interval over drivers of intra- and inter-driver validation errors
+    (inter: the two-way bootstrap over drivers), with the reference rows (the generator's law noise
+    off and noisy, with and without its reaction delay; zero acceleration) as horizontal lines. On
     pooled data (one driver, no inter-driver validation) one bar per model: the pooled value, mean
     over the seeds with the lowest and highest seed as whiskers."""
     models = list(results["models"])
@@ -109,7 +112,8 @@ def fig7_errors(results: dict, path: Path) -> Path:
             f": mean over {seeds} seeds, whiskers from the lowest to the highest seed" if seeds > 1 else ""))
     else:
         what = "95 % bootstrap confidence interval" if with_ci else "standard deviation"
-        fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)")
+        fig.suptitle(f"Validation errors: mean and {what} over drivers (Figure 7)" + (
+            "\nintra: drivers resampled; inter: calibration and target drivers resampled together" if with_ci else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -13,6 +13,7 @@ from ..data.dataset import Dataset
 from ..models import load_checkpoint
 from . import figures as F
 from . import seeds as S
+from . import uncertainty as U
 from .uncertainty import mean_ci
 
 log = logging.getLogger(__name__)
@@ -79,26 +80,37 @@ def table1_md(t1: dict) -> str:
     return "\n".join(lines)
 
 
-def _ci(c: dict | None, digits: int = 3) -> str:
-    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict."""
+def _ci(c: dict | None, digits: int = 3, median: bool = False) -> str:
+    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict, with
+    ``; median m`` after it when ``median`` (and the dict has one)."""
     if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
         return "–"
     text = f"{_f(c['mean'], digits)} [{_f(c.get('low'), digits)}, {_f(c.get('high'), digits)}]"
+    if median and c.get("median") is not None:
+        text += f"; median {_f(c['median'], digits)}"
     return text + (f" ({c['undefined']} undef.)" if c.get("undefined") else "")
 
 
 def _interval_note(results: dict) -> str:
     comp = results.get("comparison") or {}
     seeds = comp.get("seeds") or ["0"]
-    unit = "validation periods (one pooled driver)" if comp.get("unit") == "period" else "drivers"
-    over = f"{len(seeds)} seeds averaged per driver, then " if len(seeds) > 1 and unit == "drivers" else ""
-    return (f"Mean [95 % bootstrap confidence interval] over {unit} ({over}BCa bootstrap, scipy.stats; "
-            f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}). Undefined values (NaN: a set whose observed "
-            "speeds are all zero) are counted and left out."
+    several = len(seeds) > 1
+    n_seeds = f"{len(seeds)} seed{'s' if several else ''}"
+    if comp.get("unit") == "period":
+        text = (f"Mean [95 % BCa bootstrap confidence interval, scipy.stats] over the validation periods (one pooled "
+                f"driver; {n_seeds}); median after it. Only the periods are resampled, not the seeds.")
+    else:
+        text = (f"Mean [95 % BCa bootstrap confidence interval, scipy.stats]; median after it; {n_seeds}. Intra-driver: "
+                f"over drivers ({'each driver averaged over the seeds first, then ' if several else ''}the drivers "
+                "resampled). Inter-driver: the mean of the matrix's off-diagonal cells "
+                f"({'averaged over the seeds cell by cell first; ' if several else ''}median: of the cells), with a "
+                "two-way bootstrap: one resample of drivers picks both the calibration drivers (rows) and the "
+                "target drivers (columns). Only drivers are resampled, never the seeds.")
+    return (text + " Undefined values (NaN: a set whose observed speeds are all zero) are counted and left out."
             + (" The pooled driver's own value is the mean over the seeds [lowest, highest seed]."
-               if len(seeds) > 1 and unit != "drivers" else "")
+               if several and comp.get("unit") == "period" else "")
             + (" Collisions are counted over every seed's models (a kind without a seed, Loess, once)."
-               if len(seeds) > 1 else ""))
+               if several else ""))
 
 
 def headline_md(results: dict) -> str:
@@ -113,9 +125,13 @@ def headline_md(results: dict) -> str:
         if pooled and level == "intra":  # one driver: the pooled value (over seeds: mean [lowest, highest]),
             # and the interval over periods beside it
             per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
-            return _spread(S.pooled_values(r, metric), 3) + (f"; per period {_ci(per)}" if per else "")
+            return _spread(S.pooled_values(r, metric), 3) + (f"; per period {_ci(per, median=True)}" if per else "")
         if got:
-            return _ci(got)
+            text = _ci(got, median=True)
+            draws = (r.get(f"{level}_mean", {}).get(metric) or {}).get("draws") if level == "intra" else None
+            if draws and len(draws) > 1:  # a noisy reference row: its noise draws' spread
+                text += f"; draws {_f(min(draws))}–{_f(max(draws))}"
+            return text
         d = r.get(f"{level}_mean", {}).get(metric)
         return f"{_f(d.get('mean'))} ± {_f(d.get('std'))}" if d else "–"
 
@@ -129,7 +145,16 @@ def headline_md(results: dict) -> str:
         lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
-    return "\n".join(lines)
+    return "\n".join(lines + references_md(results))
+
+
+def references_md(results: dict) -> list[str]:
+    """What each reference row is, one line each (the rows are yardsticks, not models)."""
+    floors = results.get("floors") or {}
+    if not floors:
+        return []
+    return ["", "Reference rows (rolled out by the same simulator on the replayed leaders; none is a proven lower "
+            "bound on a model's error):", "", *[f"- _{r['label']}_: {r.get('what', '')}" for r in floors.values()]]
 
 
 def bounds_md(results: dict) -> str:
@@ -205,31 +230,62 @@ def real_data_md(results: dict) -> str:
         "| Model (FollowNet, NGSIM) | spacing MSE, m² | collisions per 1000 events |", "|---|---|---|", *ref])
 
 
-def paired_md(results: dict) -> str:
-    """DDPGvRT against every model (and the reference rows), Wilcoxon signed-rank, Holm-corrected."""
+def _names(results: dict) -> dict[str, str]:
+    return {**{m: F.label(m) for m in results["models"]},
+            **{f: r["label"] for f, r in (results.get("floors") or {}).items()}}
+
+
+def _pair_row(r: dict, names: dict[str, str], unit: str, pooled: bool) -> str:
+    a, b = names.get(r["a"], r["a"]), names.get(r["b"], r["b"])
+    if r.get("reference_row"):
+        b = f"_reference: {b}_"
+    note = ""
+    if r.get("direction_differs"):
+        head = "pooled value" if pooled else "headline mean"
+        lower = a if r["headline_difference"] < 0 else b
+        note = (f" **The {head} and the per-{unit} test point opposite ways**: {head} difference "
+                f"{_f(r['headline_difference'], 4)} ({lower} lower).")
+    return (f"| {a} vs {b} | {r['n']} ({r['nonzero']}) | {_f(r.get('mean_difference'), 4)} | "
+            f"{_f(r['median_difference'], 4)} | {_f(r.get('headline_difference'), 4)} | {_f(r['statistic'], 1)} | "
+            f"{_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']}{note} |")
+
+
+def paired_md(results: dict, key: str = "paired", what: str = "spacing") -> str:
+    """Every pair of models, Wilcoxon signed-rank over the paired unit, Holm over all pairs; then
+    every model against each reference row, tested alone."""
     comp = results.get("comparison") or {}
-    rows = comp.get("paired") or []
+    rows = comp.get(key) or []
     if not rows:
-        return "_No paired comparison: needs DDPGvRT and at least one other model._"
+        return "_No paired comparison: needs at least two models._"
     unit = comp.get("unit", "driver")
-    names = {**{m: F.label(m) for m in results["models"]},
-             **{f: r["label"] for f, r in (results.get("floors") or {}).items()}}
-    lines = [f"DDPGvRT against each model, paired over {unit}s on the validation spacing RMSPE "
-             f"({'seeds averaged per driver; ' if unit == 'driver' else ''}Wilcoxon signed-rank, two-sided, "
-             "zero differences dropped; Holm's correction over the model rows; the reference rows are tested "
-             "alone, outside that family). Difference = DDPGvRT minus the other; verdict for DDPGvRT at 5 %.", "",
-             f"| Pair | {unit}s (non-zero) | median difference | Wilcoxon statistic | p | Holm-adjusted p | verdict |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        pair = f"DDPGvRT vs {'_reference: ' + names.get(r['model'], r['model']) + '_' if r.get('floor') else names.get(r['model'], r['model'])}"
-        lines.append(f"| {pair} | {r['n']} ({r['nonzero']}) | {_f(r['median_difference'], 4)} | "
-                     f"{_f(r['statistic'], 1)} | {_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']} |")
+    pooled = unit == "period"
+    names = _names(results)
+    head = "pooled value" if pooled else "headline mean"
+    lines = [f"Every pair of models, paired over {unit}s on the validation {what} RMSPE "
+             f"({'seeds averaged per driver; ' if unit == 'driver' else 'each seed rolled out and scored per period, seeds averaged per period; '}"
+             f"Wilcoxon signed-rank, two-sided, zero differences dropped; Holm's correction over all {len(rows)} pairs). "
+             f"Differences are A minus B: the mean and median over the paired {unit}s (the test's unit), and the "
+             f"difference of the {head}s printed in the headline"
+             + (" (the RMSPE pooled over all periods, which weighs long periods more: it can rank a pair otherwise "
+                "than the per-period test, and the row says so)" if pooled else "")
+             + ". Verdict for A at 5 % (Holm-adjusted): better = A's error lower.", "",
+             f"| Pair (A vs B) | {unit}s (non-zero) | mean difference per {unit} | median difference | "
+             f"{head} difference | Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    lines += [_pair_row(r, names, unit, pooled) for r in rows]
     small = [r for r in rows if 0 < r["nonzero"] < 6]
     if small:
         lines += ["", f"With {min(r['nonzero'] for r in small)} non-zero differences the smallest possible two-sided "
                   f"p is {2 / 2 ** min(r['nonzero'] for r in small):.3f}: no pair can be separated at 5 % on so few "
                   f"{unit}s."]
     lines += _holm_floor_note(rows, unit)
+    refs = (comp.get("paired_references") or []) if key == "paired" else []
+    if refs:
+        lines += ["", "Every model against each reference row (tested alone, outside the Holm family: the reference "
+                  "rows are yardsticks, not claims about models; p unadjusted).", "",
+                  f"| Pair (A vs B) | {unit}s (non-zero) | mean difference per {unit} | median difference | "
+                  f"{head} difference | Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
+                  "|---|---|---|---|---|---|---|---|---|", *[_pair_row(r, names, unit, pooled) for r in refs]]
     return "\n".join(lines)
 
 
@@ -238,7 +294,7 @@ def _holm_floor(rows: list[dict]) -> tuple[float, int, int] | None:
     paired differences n: the smallest two-sided Wilcoxon p on n differences is 2 / 2**n (every
     difference of one sign), and Holm multiplies the smallest p of m rows by m. None: fewer than
     two model rows (nothing to correct)."""
-    family = [r for r in rows if not r.get("floor") and r.get("p") is not None and np.isfinite(r["p"])]
+    family = [r for r in rows if not r.get("reference_row") and r.get("p") is not None and np.isfinite(r["p"])]
     if len(family) < 2:
         return None
     m, n = len(family), max(r["nonzero"] for r in family)
@@ -254,7 +310,7 @@ def _holm_floor_note(rows: list[dict], unit: str, alpha: float = 0.05) -> list[s
     need = int(np.floor(np.log2(2 * m / alpha))) + 1
     return ["", f"**No model pair can be separated at 5 % by this design:** with at most {n} non-zero paired "
             f"differences the smallest possible two-sided p is 2/2^{n} = {2 / 2 ** n:.4f}, and Holm's correction over "
-            f"{m} model rows makes the smallest possible adjusted p {floor:.3f}. Every verdict here is therefore "
+            f"{m} pairs makes the smallest possible adjusted p {floor:.3f}. Every verdict here is therefore "
             f"'not distinguishable' whatever the errors; separating a pair needs at least {need} {unit}s."]
 
 
@@ -331,17 +387,21 @@ def selection_md(results: dict) -> str:
         "headline or with the other models.", "", *head, *rows[True]])
 
 
-def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
-    rows = [r for r in rows if not r.get("floor")]
-    if not rows:
+def _verdict_sentence(rows: list[dict], what: str, unit: str, model: str = "ddpg_vrt") -> str | None:
+    """The paper's claim that ``model`` is the most accurate, from its pairs in the whole family
+    (every pair of models, Holm over all of them)."""
+    family = [r for r in rows if not r.get("reference_row")]
+    mine = [U.from_side(r, model) for r in family if model in (r["a"], r["b"])]
+    if not mine:
         return None
-    got = _holm_floor(rows)
+    name = F.label(model)
+    got = _holm_floor(family)
     if got is not None and got[0] >= 0.05:
         return (f"**Not testable at this size**: no paired test over {got[2]} {unit}s with Holm's correction over "
-                f"{got[1]} models can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
-                f"whether DDPGvRT's intra-driver validation {what} error is lower than the others'; the means and "
+                f"{got[1]} pairs can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
+                f"whether {name}'s intra-driver validation {what} error is lower than the others'; the means and "
                 "intervals in the headline are descriptive only.")
-    groups = {v: [F.label(r["model"]) for r in rows if r["verdict"] == v]
+    groups = {v: [F.label(r["b"]) for r in mine if r["verdict"] == v]
               for v in ("better", "not distinguishable", "worse")}
     parts = []
     if groups["better"]:
@@ -351,10 +411,29 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
                      "separate them)")
     if groups["worse"]:
         parts.append(f"higher than that of {', '.join(groups['worse'])}")
-    tag = ("**Supported**" if len(groups["better"]) == len(rows) else
+    tag = ("**Supported**" if len(groups["better"]) == len(mine) else
            "**Not supported**" if not groups["better"] else "**Partly supported**")
-    return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
-            f"(Wilcoxon signed-rank over {unit}s, Holm-corrected, 5 %).")
+    return (f"{tag}: {name}'s intra-driver validation {what} error is {'; '.join(parts)} "
+            f"(Wilcoxon signed-rank over {unit}s, Holm-corrected over all {len(family)} pairs of models, 5 %).")
+
+
+def _reference_sentence(results: dict) -> str | None:
+    """What the generator's law scores, noise off and noisy, as a reference (not a bound)."""
+    floors = results.get("floors") or {}
+    ci = (results.get("comparison") or {}).get("ci") or {}
+    if "oracle_noise_free" not in floors:
+        return None
+
+    def score(name):
+        c = (ci.get(name) or {}).get("intra_spacing_rmspe") or {"mean": floors[name]["intra_mean"]["spacing_rmspe"]["mean"]}
+        draws = floors[name]["intra_mean"]["spacing_rmspe"].get("draws")
+        return _ci(c) + (f" (its {len(draws)} noise draws {_f(min(draws))}–{_f(max(draws))})" if draws else "")
+
+    return (f"Reference: the generator's law with its noise off scores {score('oracle_noise_free')} validation "
+            f"spacing RMSPE, the noisy law that generated the data {score('oracle')}; without the reaction delay "
+            f"{score('memoryless_oracle_noise_free')} noise off, {score('memoryless_oracle')} noisy. The noise-off law "
+            "is the expected-best predictor available, not a proven lower bound: a model can come below it on some "
+            "drivers, and below a noisy draw more easily (the paired tests against each reference row are above).")
 
 
 def conclusions(results: dict) -> list[str]:
@@ -372,12 +451,9 @@ def conclusions(results: dict) -> list[str]:
             line = _verdict_sentence(rows, what, unit)
             if line:
                 out.append(line)
-        for r in (comp.get("paired") or []):
-            if r.get("floor") and r["model"] == "oracle":
-                out.append(f"Reference: the generator's own law scores {_ci(comp['ci'].get('oracle', {}).get('intra_spacing_rmspe'))} "
-                           f"and the memoryless one {_ci(comp['ci'].get('memoryless_oracle', {}).get('intra_spacing_rmspe'))} "
-                           "validation spacing RMSPE: no model can be expected below the first, and a model of the current "
-                           "state alone not below the second.")
+        reference = _reference_sentence(results)
+        if reference:
+            out.append(reference)
         # the headline's means (seeds averaged per driver), not the first seed's
         ci = (comp.get("ci") or {}).get("ddpg_vrt") or {}
         sp = (ci.get("intra_spacing_rmspe") or {}).get("mean", intra("ddpg_vrt"))
@@ -441,16 +517,18 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         "",
         "Intra-driver: each driver's model on its own held-out periods; inter-driver: on all periods of every "
         "other driver. " + _interval_note(results) + " Reference rows: zero acceleration, and on synthetic data "
-        "the generator's own law with each driver's true parameters and noise (oracle) and the same law without "
-        "its reaction delay (memoryless oracle), rolled out by the same simulator.",
+        "the generator's own law with each driver's true parameters, noise off and noisy (mean over seeded noise "
+        "draws), with and without its reaction delay, rolled out by the same simulator (each listed below the table).",
         "",
         headline_md(results),
         "",
-        "## Paired comparison with DDPGvRT",
+        "## Paired comparisons: every pair of models",
         "",
         paired_md(results),
         "",
     ]
+    if (results.get("comparison") or {}).get("paired_speed"):
+        lines += ["### The same on speed", "", paired_md(results, "paired_speed", "speed"), ""]
     at_bounds = bounds_md(results)
     if at_bounds:
         lines += [at_bounds, ""]
