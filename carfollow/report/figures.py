@@ -62,7 +62,7 @@ def fig7_errors(results: dict, path: Path) -> Path:
     comp = results.get("comparison") or {}
     with_ci = bool(comp.get("ci"))
     pooled = comp.get("unit") == "period"
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.4))
     levels = (("intra", "#4c72b0"),) if pooled else (("intra", "#4c72b0"), ("inter", "#dd8452"))
     width = 0.76 / len(levels)
     x = np.arange(len(models))
@@ -105,7 +105,7 @@ def fig7_errors(results: dict, path: Path) -> Path:
         ax.set_ylabel("RMSPE")
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=3, frameon=False)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=2, frameon=False)
     if pooled:
         seeds = len(comp.get("seeds") or [None])
         fig.suptitle("Validation errors of the pooled driver (Figure 7)" + (

@@ -170,16 +170,18 @@ def signed_rank_sum(diff: np.ndarray) -> float:
 
 
 def paired_test(ref: Mapping[str, float], other: Mapping[str, float]) -> dict:
-    """Wilcoxon signed-rank test of ``ref - other`` over the units both define (finite values)."""
+    """Wilcoxon signed-rank test of ``ref - other`` over the units both define (finite values), with
+    the mean and median of the differences."""
     units = [u for u in ref if u in other and np.isfinite(ref[u]) and np.isfinite(other[u])]
     a = np.array([ref[u] for u in units], dtype=float)
     b = np.array([other[u] for u in units], dtype=float)
     diff = a - b
-    out = {"n": len(units), "nonzero": int((diff != 0).sum()), "median_difference": float("nan"),
-           "statistic": float("nan"), "p": float("nan"), "signed_rank_sum": signed_rank_sum(diff)}
+    out = {"n": len(units), "nonzero": int((diff != 0).sum()), "mean_difference": float("nan"),
+           "median_difference": float("nan"), "statistic": float("nan"), "p": float("nan"),
+           "signed_rank_sum": signed_rank_sum(diff)}
     if len(units) == 0:
         return out
-    out["median_difference"] = float(np.median(diff))
+    out["mean_difference"], out["median_difference"] = float(np.mean(diff)), float(np.median(diff))
     if out["nonzero"] == 0:
         out.update(statistic=0.0, p=1.0)  # identical on every unit: nothing tells them apart
         return out
@@ -206,19 +208,12 @@ def paired_comparisons(per_unit: Mapping[str, Mapping[str, float]], reference: s
 
 def all_pairs(per_unit: Mapping[str, Mapping[str, float]], alpha: float = ALPHA, unit: str = "driver") -> list[dict]:
     """Every pair of models ``(a, b)``, ``a`` before ``b`` in ``per_unit``'s order: a paired test of
-    ``a - b`` per pair, with ``mean_difference`` (the mean over the shared units of ``a - b``, the
+    ``a - b`` per pair (its ``mean_difference`` and ``median_difference`` over the shared units, the
     unit of the test) and Holm's correction over the whole family of pairs. ``verdict`` is for
     ``a`` (``better``: a's error is lower)."""
     names = list(per_unit)
-    rows = []
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            row = {"a": a, "b": b, "unit": unit, **paired_test(per_unit[a], per_unit[b])}
-            shared = [u for u in per_unit[a] if u in per_unit[b] and np.isfinite(per_unit[a][u])
-                      and np.isfinite(per_unit[b][u])]
-            row["mean_difference"] = (float(np.mean([per_unit[a][u] - per_unit[b][u] for u in shared]))
-                                      if shared else float("nan"))
-            rows.append(row)
+    rows = [{"a": a, "b": b, "unit": unit, **paired_test(per_unit[a], per_unit[b])}
+            for i, a in enumerate(names) for b in names[i + 1:]]
     for row, adj in zip(rows, holm([r["p"] for r in rows])):
         row["p_holm"] = float(adj)
         row["verdict"] = verdict(adj, row["signed_rank_sum"], alpha)

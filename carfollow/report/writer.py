@@ -237,17 +237,48 @@ def _names(results: dict) -> dict[str, str]:
 
 def _pair_row(r: dict, names: dict[str, str], unit: str, pooled: bool) -> str:
     a, b = names.get(r["a"], r["a"]), names.get(r["b"], r["b"])
-    if r.get("reference_row"):
-        b = f"_reference: {b}_"
     note = ""
     if r.get("direction_differs"):
         head = "pooled value" if pooled else "headline mean"
         lower = a if r["headline_difference"] < 0 else b
         note = (f" **The {head} and the per-{unit} test point opposite ways**: {head} difference "
                 f"{_f(r['headline_difference'], 4)} ({lower} lower).")
+    # per driver, the headline's mean difference is the per-driver mean difference: shown once
+    headline = f" {_f(r.get('headline_difference'), 4)} |" if pooled else ""
     return (f"| {a} vs {b} | {r['n']} ({r['nonzero']}) | {_f(r.get('mean_difference'), 4)} | "
-            f"{_f(r['median_difference'], 4)} | {_f(r.get('headline_difference'), 4)} | {_f(r['statistic'], 1)} | "
+            f"{_f(r['median_difference'], 4)} |{headline} {_f(r['statistic'], 1)} | "
             f"{_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']}{note} |")
+
+
+#: A reference cell's verdict, for the model (its error lower / higher than the reference's).
+SHORT = {"better": "lower", "worse": "higher", "not distinguishable": "n.d."}
+
+
+def references_table_md(results: dict) -> list[str]:
+    """Every model against each reference row, one line per model: the verdict for the model, the
+    median difference per unit and the unadjusted p (tested alone, outside the Holm family)."""
+    comp = results.get("comparison") or {}
+    refs = comp.get("paired_references") or []
+    if not refs:
+        return []
+    unit = comp.get("unit", "driver")
+    floors = results.get("floors") or {}
+    cols = [f for f in floors if any(r["b"] == f for r in refs)]
+    cell = {(r["a"], r["b"]): r for r in refs}
+    head = "pooled value" if unit == "period" else "headline mean"
+    lines = ["", "Every model against each reference row, paired over " + unit + "s (tested alone, outside the Holm "
+             "family: the reference rows are yardsticks, not claims about models). Cell: the model's error lower / "
+             f"higher than the reference's, or n.d. (not distinguishable at 5 %, unadjusted p), with the median "
+             f"difference per {unit} (model minus reference) and p; † where the {head}s point the other way.", "",
+             "| Model | " + " | ".join(f"vs {floors[f]['label']}" for f in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for m in dict.fromkeys(r["a"] for r in refs):
+        cells = []
+        for f in cols:
+            r = cell.get((m, f))
+            cells.append("–" if r is None else f"{SHORT[r['verdict']]} ({_f(r['median_difference'], 3)}, p "
+                         f"{_f(r['p'], 3)}){' †' if r.get('direction_differs') else ''}")
+        lines.append(f"| {F.label(m)} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def paired_md(results: dict, key: str = "paired", what: str = "spacing") -> str:
@@ -260,18 +291,21 @@ def paired_md(results: dict, key: str = "paired", what: str = "spacing") -> str:
     unit = comp.get("unit", "driver")
     pooled = unit == "period"
     names = _names(results)
-    head = "pooled value" if pooled else "headline mean"
-    lines = [f"Every pair of models, paired over {unit}s on the validation {what} RMSPE "
-             f"({'seeds averaged per driver; ' if unit == 'driver' else 'each seed rolled out and scored per period, seeds averaged per period; '}"
-             f"Wilcoxon signed-rank, two-sided, zero differences dropped; Holm's correction over all {len(rows)} pairs). "
-             f"Differences are A minus B: the mean and median over the paired {unit}s (the test's unit), and the "
-             f"difference of the {head}s printed in the headline"
-             + (" (the RMSPE pooled over all periods, which weighs long periods more: it can rank a pair otherwise "
-                "than the per-period test, and the row says so)" if pooled else "")
+    how = ("seeds averaged per driver; " if unit == "driver" else
+           "each seed rolled out and scored per period, seeds averaged per period; ")
+    lines = [f"Every pair of models, paired over {unit}s on the validation {what} RMSPE ({how}Wilcoxon signed-rank, "
+             f"two-sided, zero differences dropped; Holm's correction over all {len(rows)} pairs). Differences are A "
+             f"minus B, the mean and median over the paired {unit}s (the test's unit)"
+             + (", and the difference of the pooled values printed in the headline (the RMSPE pooled over all "
+                "periods, where long periods weigh more: it can rank a pair otherwise than the per-period test, and "
+                "the row says so)" if pooled else
+                "; the mean difference is the difference of the headline's means (a row says so where the test's "
+                "direction is the other)")
              + ". Verdict for A at 5 % (Holm-adjusted): better = A's error lower.", "",
              f"| Pair (A vs B) | {unit}s (non-zero) | mean difference per {unit} | median difference | "
-             f"{head} difference | Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             + ("pooled value difference | " if pooled else "")
+             + "Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
+             "|---" * (9 if pooled else 8) + "|"]
     lines += [_pair_row(r, names, unit, pooled) for r in rows]
     small = [r for r in rows if 0 < r["nonzero"] < 6]
     if small:
@@ -279,13 +313,8 @@ def paired_md(results: dict, key: str = "paired", what: str = "spacing") -> str:
                   f"p is {2 / 2 ** min(r['nonzero'] for r in small):.3f}: no pair can be separated at 5 % on so few "
                   f"{unit}s."]
     lines += _holm_floor_note(rows, unit)
-    refs = (comp.get("paired_references") or []) if key == "paired" else []
-    if refs:
-        lines += ["", "Every model against each reference row (tested alone, outside the Holm family: the reference "
-                  "rows are yardsticks, not claims about models; p unadjusted).", "",
-                  f"| Pair (A vs B) | {unit}s (non-zero) | mean difference per {unit} | median difference | "
-                  f"{head} difference | Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
-                  "|---|---|---|---|---|---|---|---|---|", *[_pair_row(r, names, unit, pooled) for r in refs]]
+    if key == "paired":
+        lines += references_table_md(results)
     return "\n".join(lines)
 
 
@@ -427,11 +456,11 @@ def _reference_sentence(results: dict) -> str | None:
     def score(name):
         c = (ci.get(name) or {}).get("intra_spacing_rmspe") or {"mean": floors[name]["intra_mean"]["spacing_rmspe"]["mean"]}
         draws = floors[name]["intra_mean"]["spacing_rmspe"].get("draws")
-        return _ci(c) + (f" (its {len(draws)} noise draws {_f(min(draws))}–{_f(max(draws))})" if draws else "")
+        return _ci(c) + (f" ({len(draws)} noise draws {_f(min(draws))}–{_f(max(draws))})" if draws else "")
 
     return (f"Reference: the generator's law with its noise off scores {score('oracle_noise_free')} validation "
-            f"spacing RMSPE, the noisy law that generated the data {score('oracle')}; without the reaction delay "
-            f"{score('memoryless_oracle_noise_free')} noise off, {score('memoryless_oracle')} noisy. The noise-off law "
+            f"spacing RMSPE, the noisy law that generated the data {score('oracle')}; without the reaction delay, "
+            f"noise off {score('memoryless_oracle_noise_free')}, noisy {score('memoryless_oracle')}. The noise-off law "
             "is the expected-best predictor available, not a proven lower bound: a model can come below it on some "
             "drivers, and below a noisy draw more easily (the paired tests against each reference row are above).")
 
