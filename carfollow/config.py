@@ -170,9 +170,11 @@ class ReproduceConfig:
     kind (passed to every job as ``selection_holdout``; see ``TrainConfig.selection_holdout``)."""
     adaptivity: AdaptivityConfig = field(default_factory=AdaptivityConfig)
     figure6_model: str = "ddpg_s"
-    """Model whose training curves make Figure 6."""
+    """Model whose training curves make Figure 6; when it did not run (``models=[...]``), the first
+    DDPG variant that ran (none: no Figure 6)."""
     figure8_models: list[str] = field(default_factory=lambda: ["ddpg_vrt", "idm", "rnn"])
-    """Models drawn against the observed trajectories in Figure 8."""
+    """Models drawn against the observed trajectories in Figure 8 (those that ran; none of them:
+    the first three models that ran)."""
     progress: bool = True
     """Progress bars in the calibration jobs."""
     overwrite: bool = False

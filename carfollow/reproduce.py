@@ -142,6 +142,29 @@ def _compose_train(overrides: list[str]) -> DictConfig:
         return compose(config_name="train", overrides=overrides)
 
 
+def what_ran(cfg: DictConfig, ds: Dataset, adaptivity_ran: bool = True) -> dict:
+    """What the run's jobs ran, from the resolved configuration: the data's size and split, the
+    seeds, and each model's settings as its calibration jobs compose them (the model config with
+    the profile's ``overrides`` laid over it), for the report's first lines."""
+    from .train import model_node
+
+    models = {}
+    for m in cfg.models:
+        job = _compose_train([f"model={m}", sweep.tweaks_override(cfg.overrides), *sweep.data_overrides(cfg.data)])
+        node = model_node(job)
+        models[m] = {"kind": str(node.kind), "settings": OmegaConf.to_container(node, resolve=True)}
+    cal = len(ds.select(split="calibration").periods)
+    out = {"data": {"drivers": len(ds.drivers), "periods": len(ds), "calibration": cal, "validation": len(ds) - cal},
+           "seeds": [int(s) for s in cfg.seeds], "selection_holdout": float(cfg.selection_holdout), "models": models,
+           "adaptivity": None}
+    if adaptivity_ran:
+        from .report.figures import label
+
+        out["adaptivity"] = {"model": cfg.adaptivity.model, "model_label": label(cfg.adaptivity.model),
+                             "n_drivers": int(cfg.adaptivity.n_drivers), "episodes": int(cfg.adaptivity.episodes)}
+    return out
+
+
 def _natural(s: str):
     return (0, int(s)) if s.isdigit() else (1, s)
 
@@ -322,7 +345,8 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)
     models = stages.run("validate", validate_stage, ds, fitted, out, styles)
     first_seed = int(cfg.seeds[0]) if "seeds" in cfg else int(cfg.seed)  # the bootstrap's and the oracle's noise seed
-    floors = stages.run("floors", floors_stage, ds, first_seed)
+    # a run that fits the zero model shows it once, as a model
+    floors = stages.run("floors", floors_stage, ds, first_seed, zero=not any(m["kind"] == "zero" for m in models.values()))
     comparison = stages.run("compare", comparison_stage, ds, models, floors, first_seed, styles)
     adapt = None
     if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
@@ -336,6 +360,7 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
             "n_periods": described["n_periods"], "minutes": described["minutes"]},
         "table1": described["table1"], "styles": styles, "ari": described.get("ari"),
         "seeds": [int(x) for x in cfg.seeds], "selection_holdout": float(cfg.selection_holdout),
+        "ran": what_ran(cfg, ds, adaptivity_ran=adapt is not None),
         "models": models, "floors": floors, "comparison": comparison, "adaptivity": adapt,
         "config": OmegaConf.to_container(cfg, resolve=True), "versions": versions(),
     }

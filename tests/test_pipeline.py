@@ -55,7 +55,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     # reference rows on synthetic data; every pair of models in one Holm family, every model against each reference
     assert list(saved["floors"]) == ["zero_acceleration", "oracle_noise_free", "oracle", "memoryless_oracle_noise_free",
                                      "memoryless_oracle"]
-    models = list(cfg.models)
+    models = list(saved["models"])  # the order the models ran in (batched kinds first)
+    assert set(models) == set(cfg.models)
     assert [(row["a"], row["b"]) for row in comp["paired"]] == \
         [(a, b) for i, a in enumerate(models) for b in models[i + 1:]]
     assert {(row["a"], row["b"]) for row in comp["paired_references"]} == {(m, f) for m in models for f in saved["floors"]}
@@ -93,8 +94,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     report = (tmp_path / "REPORT.md").read_text()
     for needle in ("Table 1", "Table 4", "Figure 7", "Figure 9", "Figure 10", "What this run supports",
                    "Wall time per stage", "the paper's rule (looks at validation data", "| paper |",
-                   "Paired comparisons: every pair of models", "| IDM vs RNN |", "Generator's law, noise off",
-                   "Memoryless law, noisy (5 draws)"):
+                   "Paired comparisons: every pair of models", "| RNN vs IDM |", "Generator's law, noise off",
+                   "Memoryless law, noisy (5 draws)", "**What ran** (from the resolved configuration)"):
         assert needle in report
     figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"fig3_speed_gap.png", "fig6_training_curves.png", "fig7_validation_errors.png",

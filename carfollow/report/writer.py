@@ -52,6 +52,58 @@ def training_payload(results: dict, model: str, driver: str) -> dict | None:
     return load_checkpoint(entry["checkpoints"][driver])
 
 
+#: Figure 6's model when ``figure6_model`` is empty or did not run: the paper's (DDPGs), else the
+#: first DDPG variant that ran.
+FIGURE6_PREFERENCE = ("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt")
+
+
+def figure6_model(results: dict, wanted: str | None) -> str | None:
+    """The model whose training curves make Figure 6: ``wanted`` if it ran, else a DDPG variant
+    that ran (None: no DDPG model ran, no Figure 6)."""
+    models = results["models"]
+    if wanted and wanted in models:
+        return wanted
+    ddpg = [m for m in models if models[m].get("kind") == "ddpg"]
+    choice = next((m for m in FIGURE6_PREFERENCE if m in ddpg), ddpg[0] if ddpg else None)
+    if wanted:
+        log.warning("figure6_model=%s did not run; Figure 6 shows %s", wanted, choice or "nothing (no DDPG model ran)")
+    return choice
+
+
+#: The settings the report's first lines name for each kind (resolved, as the jobs ran them).
+KIND_SETTINGS = {
+    "ddpg": lambda c: (f"{c['episodes']} DDPG episode{'s' if c['episodes'] != 1 else ''} (replay start "
+                       f"{c['replay_start']}, {c['periods_per_episode']} periods per episode)"),
+    "idm": lambda c: (f"GA population {c['population']}, at most {c['max_generations']} generations (stall "
+                      f"{c['stall_generations']}), {c['runs']} run{'s' if c['runs'] != 1 else ''}"),
+    "nna": lambda c: f"{c['epochs']} epochs",
+    "rnn": lambda c: f"{c['epochs']} epochs",
+    "loess": lambda c: f"span {c['span']}",
+    "zero": lambda c: "nothing to fit",
+}
+
+
+def what_ran_md(ran: dict) -> str:
+    """The report's first line: what ran, from the resolved configuration (an override shows here)."""
+    data = ran["data"]
+    seeds = ran["seeds"]
+    parts = [f"{data['drivers']} driver{'s' if data['drivers'] != 1 else ''}, {data['periods']} periods "
+             f"({data['calibration']} calibration / {data['validation']} validation)",
+             f"seed{'s' if len(seeds) != 1 else ''} {', '.join(map(str, seeds))}",
+             f"selection slice: the last {ran['selection_holdout']:.0%} of each driver's calibration periods"]
+    groups: dict[str, list[str]] = {}
+    for m, entry in ran["models"].items():
+        describe = KIND_SETTINGS.get(entry["kind"])
+        text = describe(entry["settings"]) if describe else entry["kind"]
+        groups.setdefault(text, []).append(F.label(m))
+    parts += [f"{', '.join(ms)}: {text}" for text, ms in groups.items()]
+    adapt = ran.get("adaptivity")
+    if adapt:
+        parts.append(f"adaptivity: {adapt['model_label']} of {adapt['n_drivers']} driver"
+                     f"{'s' if adapt['n_drivers'] != 1 else ''}, {adapt['episodes']} retraining episodes")
+    return "**What ran** (from the resolved configuration): " + "; ".join(parts) + "."
+
+
 def make_figures(results: dict, ds: Dataset, out: Path, cfg) -> dict[str, str]:
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -60,9 +112,12 @@ def make_figures(results: dict, ds: Dataset, out: Path, cfg) -> dict[str, str]:
     made["fig9_spacing"] = F.fig9_matrices(results, "spacing_rmspe", fig_dir / "fig9_inter_driver_spacing.png")
     made["fig9_speed"] = F.fig9_matrices(results, "speed_rmspe", fig_dir / "fig9_inter_driver_speed.png")
     driver = ds.drivers[0]
-    made["fig8"] = F.fig8_trajectories(results, ds, driver, list(cfg.figure8_models), fig_dir / "fig8_trajectories.png")
-    payload = training_payload(results, cfg.figure6_model, driver)
-    made["fig6"] = F.fig6_training(payload, driver, cfg.figure6_model, fig_dir / "fig6_training_curves.png")
+    # the configured models that ran, else the first three that ran (a run of a subset of models)
+    fig8 = [m for m in cfg.figure8_models if m in results["models"]] or list(results["models"])[:3]
+    made["fig8"] = F.fig8_trajectories(results, ds, driver, fig8, fig_dir / "fig8_trajectories.png")
+    fig6 = figure6_model(results, cfg.figure6_model)
+    payload = training_payload(results, fig6, driver) if fig6 else None
+    made["fig6"] = F.fig6_training(payload, driver, fig6, fig_dir / "fig6_training_curves.png") if fig6 else None
     made["fig10"] = F.fig10_adaptivity(results.get("adaptivity"), fig_dir / "fig10_adaptivity.png")
     return {k: str(Path(v).relative_to(out)) for k, v in made.items() if v is not None and Path(v).exists()}
 
@@ -532,7 +587,9 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
     lines = [
         f"# Reproduction of Zhu, Wang & Wang (2018): profile `{results['profile']}`",
         "",
-        f"{results['description']}",
+        *([what_ran_md(results["ran"]), ""] if results.get("ran") else []),
+        f"Profile description (as written for `{results['profile']}`; where it and the line above differ, the line "
+        f"above is what ran): {results['description']}" if results.get("ran") else f"{results['description']}",
         "",
         f"Data: **{d['name']}** (`{d['source']}`): {d['n_drivers']} drivers, {d['n_periods']} periods, "
         f"{d['minutes']:.0f} minutes. Every model is calibrated per driver on its calibration periods and "
