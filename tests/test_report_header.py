@@ -45,3 +45,10 @@ def test_a_subset_of_models_gets_a_figure_6_model_that_ran():
     assert figure6_model({"models": {"idm": {"kind": "idm"}, "ddpg_vrt": ddpg, "ddpg_v": ddpg}}, "ddpg_s") == "ddpg_v"
     assert figure6_model({"models": {"ddpg_s": ddpg}}, "ddpg_s") == "ddpg_s"
     assert figure6_model({"models": {"idm": {"kind": "idm"}}}, "ddpg_s") is None  # no DDPG ran: no Figure 6
+
+
+def test_table_4_says_when_its_model_did_not_run():
+    from carfollow.report.writer import table4_md
+
+    assert "DDPGvRT, the model of the paper's Table 4, did not run" in table4_md(None, None, ran=False)
+    assert "needs at least two drivers of each style" in table4_md(None, None)

@@ -398,7 +398,9 @@ def _holm_floor_note(rows: list[dict], unit: str, alpha: float = 0.05) -> list[s
             f"'not distinguishable' whatever the errors; separating a pair needs at least {need} {unit}s."]
 
 
-def table4_md(t4: dict | None, t4_ci: dict | None = None) -> str:
+def table4_md(t4: dict | None, t4_ci: dict | None = None, ran: bool = True) -> str:
+    if not ran:
+        return "_Not available: DDPGvRT, the model of the paper's Table 4, did not run (`models=[...]`)._"
     if not t4:
         return "_Not available: needs at least two drivers of each style._"
     lines = ["Mean [95 % CI over calibration drivers of the row's style] of each calibration driver's error on "
@@ -645,6 +647,8 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
               selection_md(results), ""]
     if "fig6" in figs:
         lines += ["## Figure 6: training curves", "", f"![Figure 6]({figs['fig6']})", ""]
+    elif not any(r.get("kind") == "ddpg" for r in results["models"].values()):
+        lines += ["## Figure 6: training curves", "", "_Not drawn: no DDPG model ran._", ""]
     if "fig8" in figs:
         lines += ["## Figure 8: a stable and a dynamic validation period", "", f"![Figure 8]({figs['fig8']})", ""]
     lines += ["## Figure 9: inter-driver matrices", ""]
@@ -653,12 +657,12 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
             lines += [f"![{k}]({figs[k]})", ""]
     lines += ["## Table 4: DDPGvRT inter-driver spacing error by driving style", "",
               table4_md(results["models"].get("ddpg_vrt", {}).get("table4"),
-                        (results.get("comparison") or {}).get("table4")), ""]
+                        (results.get("comparison") or {}).get("table4"), "ddpg_vrt" in results["models"]), ""]
     lines += ["## Adaptivity (section 6.3, Figure 10)", ""]
     if "fig10" in figs:
         lines += [f"![Figure 10]({figs['fig10']})", ""]
     else:
-        lines += ["_Not run: needs the DDPGvRT models and at least three drivers._", ""]
+        lines += [f"_Not run: needs the {F.label(cfg.adaptivity.model)} models and at least three drivers._", ""]
     lines += ["## Collisions", "", collisions_md(results)]
     lines += ["", "## Wall time per stage", ""]
     timings, every = results.get("timings") or {}, results.get("timings_all_invocations")
