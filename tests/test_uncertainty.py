@@ -81,14 +81,15 @@ def test_identical_models_are_not_distinguishable_and_the_table_is_holm_correcte
         "better_model": {d: v - 0.03 for d, v in base.items()},
         "noise": {d: v + (0.001 if i % 2 else -0.001) * (i + 1) for i, (d, v) in enumerate(base.items())},
     }
-    rows = {r["model"]: r for r in U.paired_comparisons(per_unit, "ddpg_vrt")}
+    family = U.all_pairs(per_unit)
+    assert len(family) == 10  # every pair of the 5 models
+    rows = {r["b"]: r for r in family if r["a"] == "ddpg_vrt"}
     assert set(rows) == {"same", "worse_model", "better_model", "noise"}
     assert rows["same"]["p"] == 1.0 and rows["same"]["verdict"] == "not distinguishable"
     assert rows["worse_model"]["verdict"] == "better"   # DDPGvRT is lower than it
     assert rows["better_model"]["verdict"] == "worse"
     assert rows["noise"]["verdict"] == "not distinguishable"
-    np.testing.assert_allclose([rows[m]["p_holm"] for m in rows], U.holm([rows[m]["p"] for m in rows]))
-    assert U.paired_comparisons(per_unit, "absent") == []
+    np.testing.assert_allclose([r["p_holm"] for r in family], U.holm([r["p"] for r in family]))
 
 
 def _crossed(D=12, seed=0):

@@ -190,22 +190,6 @@ def paired_test(ref: Mapping[str, float], other: Mapping[str, float]) -> dict:
     return out
 
 
-def paired_comparisons(per_unit: Mapping[str, Mapping[str, float]], reference: str, alpha: float = ALPHA,
-                       unit: str = "driver") -> list[dict]:
-    """The reference model against every other model (one row each), Holm-corrected over the rows.
-
-    ``per_unit``: ``{model: {unit: value}}`` (a driver's value averaged over seeds already).
-    """
-    if reference not in per_unit:
-        return []
-    rows = [{"reference": reference, "model": m, "unit": unit, **paired_test(per_unit[reference], per_unit[m])}
-            for m in per_unit if m != reference]
-    for row, adj in zip(rows, holm([r["p"] for r in rows])):
-        row["p_holm"] = float(adj)
-        row["verdict"] = verdict(adj, row["signed_rank_sum"], alpha)
-    return rows
-
-
 def all_pairs(per_unit: Mapping[str, Mapping[str, float]], alpha: float = ALPHA, unit: str = "driver") -> list[dict]:
     """Every pair of models ``(a, b)``, ``a`` before ``b`` in ``per_unit``'s order: a paired test of
     ``a - b`` per pair (its ``mean_difference`` and ``median_difference`` over the shared units, the
