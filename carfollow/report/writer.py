@@ -13,6 +13,7 @@ from ..data.dataset import Dataset
 from ..models import load_checkpoint
 from . import figures as F
 from . import seeds as S
+from . import uncertainty as U
 from .uncertainty import mean_ci
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,58 @@ def training_payload(results: dict, model: str, driver: str) -> dict | None:
     return load_checkpoint(entry["checkpoints"][driver])
 
 
+#: Figure 6's model when ``figure6_model`` is empty or did not run: the paper's (DDPGs), else the
+#: first DDPG variant that ran.
+FIGURE6_PREFERENCE = ("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt")
+
+
+def figure6_model(results: dict, wanted: str | None) -> str | None:
+    """The model whose training curves make Figure 6: ``wanted`` if it ran, else a DDPG variant
+    that ran (None: no DDPG model ran, no Figure 6)."""
+    models = results["models"]
+    if wanted and wanted in models:
+        return wanted
+    ddpg = [m for m in models if models[m].get("kind") == "ddpg"]
+    choice = next((m for m in FIGURE6_PREFERENCE if m in ddpg), ddpg[0] if ddpg else None)
+    if wanted:
+        log.warning("figure6_model=%s did not run; Figure 6 shows %s", wanted, choice or "nothing (no DDPG model ran)")
+    return choice
+
+
+#: The settings the report's first lines name for each kind (resolved, as the jobs ran them).
+KIND_SETTINGS = {
+    "ddpg": lambda c: (f"{c['episodes']} DDPG episode{'s' if c['episodes'] != 1 else ''} (replay start "
+                       f"{c['replay_start']}, {c['periods_per_episode']} periods per episode)"),
+    "idm": lambda c: (f"GA population {c['population']}, at most {c['max_generations']} generations (stall "
+                      f"{c['stall_generations']}), {c['runs']} run{'s' if c['runs'] != 1 else ''}"),
+    "nna": lambda c: f"{c['epochs']} epochs",
+    "rnn": lambda c: f"{c['epochs']} epochs",
+    "loess": lambda c: f"span {c['span']}",
+    "zero": lambda c: "nothing to fit",
+}
+
+
+def what_ran_md(ran: dict) -> str:
+    """The report's first line: what ran, from the resolved configuration (an override shows here)."""
+    data = ran["data"]
+    seeds = ran["seeds"]
+    parts = [f"{data['drivers']} driver{'s' if data['drivers'] != 1 else ''}, {data['periods']} periods "
+             f"({data['calibration']} calibration / {data['validation']} validation)",
+             f"seed{'s' if len(seeds) != 1 else ''} {', '.join(map(str, seeds))}",
+             f"selection slice: the last {ran['selection_holdout']:.0%} of each driver's calibration periods"]
+    groups: dict[str, list[str]] = {}
+    for m, entry in ran["models"].items():
+        describe = KIND_SETTINGS.get(entry["kind"])
+        text = describe(entry["settings"]) if describe else entry["kind"]
+        groups.setdefault(text, []).append(F.label(m))
+    parts += [f"{', '.join(ms)}: {text}" for text, ms in groups.items()]
+    adapt = ran.get("adaptivity")
+    if adapt:
+        parts.append(f"adaptivity: {adapt['model_label']} of {adapt['n_drivers']} driver"
+                     f"{'s' if adapt['n_drivers'] != 1 else ''}, {adapt['episodes']} retraining episodes")
+    return "**What ran** (from the resolved configuration): " + "; ".join(parts) + "."
+
+
 def make_figures(results: dict, ds: Dataset, out: Path, cfg) -> dict[str, str]:
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -59,9 +112,12 @@ def make_figures(results: dict, ds: Dataset, out: Path, cfg) -> dict[str, str]:
     made["fig9_spacing"] = F.fig9_matrices(results, "spacing_rmspe", fig_dir / "fig9_inter_driver_spacing.png")
     made["fig9_speed"] = F.fig9_matrices(results, "speed_rmspe", fig_dir / "fig9_inter_driver_speed.png")
     driver = ds.drivers[0]
-    made["fig8"] = F.fig8_trajectories(results, ds, driver, list(cfg.figure8_models), fig_dir / "fig8_trajectories.png")
-    payload = training_payload(results, cfg.figure6_model, driver)
-    made["fig6"] = F.fig6_training(payload, driver, cfg.figure6_model, fig_dir / "fig6_training_curves.png")
+    # the configured models that ran, else the first three that ran (a run of a subset of models)
+    fig8 = [m for m in cfg.figure8_models if m in results["models"]] or list(results["models"])[:3]
+    made["fig8"] = F.fig8_trajectories(results, ds, driver, fig8, fig_dir / "fig8_trajectories.png")
+    fig6 = figure6_model(results, cfg.figure6_model)
+    payload = training_payload(results, fig6, driver) if fig6 else None
+    made["fig6"] = F.fig6_training(payload, driver, fig6, fig_dir / "fig6_training_curves.png") if fig6 else None
     made["fig10"] = F.fig10_adaptivity(results.get("adaptivity"), fig_dir / "fig10_adaptivity.png")
     return {k: str(Path(v).relative_to(out)) for k, v in made.items() if v is not None and Path(v).exists()}
 
@@ -79,26 +135,37 @@ def table1_md(t1: dict) -> str:
     return "\n".join(lines)
 
 
-def _ci(c: dict | None, digits: int = 3) -> str:
-    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict."""
+def _ci(c: dict | None, digits: int = 3, median: bool = False) -> str:
+    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict, with
+    ``; median m`` after it when ``median`` (and the dict has one)."""
     if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
         return "–"
     text = f"{_f(c['mean'], digits)} [{_f(c.get('low'), digits)}, {_f(c.get('high'), digits)}]"
+    if median and c.get("median") is not None:
+        text += f"; median {_f(c['median'], digits)}"
     return text + (f" ({c['undefined']} undef.)" if c.get("undefined") else "")
 
 
 def _interval_note(results: dict) -> str:
     comp = results.get("comparison") or {}
     seeds = comp.get("seeds") or ["0"]
-    unit = "validation periods (one pooled driver)" if comp.get("unit") == "period" else "drivers"
-    over = f"{len(seeds)} seeds averaged per driver, then " if len(seeds) > 1 and unit == "drivers" else ""
-    return (f"Mean [95 % bootstrap confidence interval] over {unit} ({over}BCa bootstrap, scipy.stats; "
-            f"{len(seeds)} seed{'s' if len(seeds) > 1 else ''}). Undefined values (NaN: a set whose observed "
-            "speeds are all zero) are counted and left out."
+    several = len(seeds) > 1
+    n_seeds = f"{len(seeds)} seed{'s' if several else ''}"
+    if comp.get("unit") == "period":
+        text = (f"Mean [95 % BCa bootstrap confidence interval, scipy.stats] over the validation periods (one pooled "
+                f"driver; {n_seeds}); median after it. Only the periods are resampled, not the seeds.")
+    else:
+        text = (f"Mean [95 % BCa bootstrap confidence interval, scipy.stats]; median after it; {n_seeds}. Intra-driver: "
+                f"over drivers ({'each driver averaged over the seeds first, then ' if several else ''}the drivers "
+                "resampled). Inter-driver: the mean of the matrix's off-diagonal cells "
+                f"({'averaged over the seeds cell by cell first; ' if several else ''}median: of the cells), with a "
+                "two-way bootstrap: one resample of drivers picks both the calibration drivers (rows) and the "
+                "target drivers (columns). Only drivers are resampled, never the seeds.")
+    return (text + " Undefined values (NaN: a set whose observed speeds are all zero) are counted and left out."
             + (" The pooled driver's own value is the mean over the seeds [lowest, highest seed]."
-               if len(seeds) > 1 and unit != "drivers" else "")
+               if several and comp.get("unit") == "period" else "")
             + (" Collisions are counted over every seed's models (a kind without a seed, Loess, once)."
-               if len(seeds) > 1 else ""))
+               if several else ""))
 
 
 def headline_md(results: dict) -> str:
@@ -113,9 +180,13 @@ def headline_md(results: dict) -> str:
         if pooled and level == "intra":  # one driver: the pooled value (over seeds: mean [lowest, highest]),
             # and the interval over periods beside it
             per = ci.get(name, {}).get("period_spacing_rmspe") if metric == "spacing_rmspe" else None
-            return _spread(S.pooled_values(r, metric), 3) + (f"; per period {_ci(per)}" if per else "")
+            return _spread(S.pooled_values(r, metric), 3) + (f"; per period {_ci(per, median=True)}" if per else "")
         if got:
-            return _ci(got)
+            text = _ci(got, median=True)
+            draws = (r.get(f"{level}_mean", {}).get(metric) or {}).get("draws") if level == "intra" else None
+            if draws and len(draws) > 1:  # a noisy reference row: its noise draws' spread
+                text += f"; draws {_f(min(draws))}–{_f(max(draws))}"
+            return text
         d = r.get(f"{level}_mean", {}).get(metric)
         return f"{_f(d.get('mean'))} ± {_f(d.get('std'))}" if d else "–"
 
@@ -129,7 +200,16 @@ def headline_md(results: dict) -> str:
         lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
-    return "\n".join(lines)
+    return "\n".join(lines + references_md(results))
+
+
+def references_md(results: dict) -> list[str]:
+    """What each reference row is, one line each (the rows are yardsticks, not models)."""
+    floors = results.get("floors") or {}
+    if not floors:
+        return []
+    return ["", "Reference rows (rolled out by the same simulator on the replayed leaders; none is a proven lower "
+            "bound on a model's error):", "", *[f"- _{r['label']}_: {r.get('what', '')}" for r in floors.values()]]
 
 
 def bounds_md(results: dict) -> str:
@@ -205,31 +285,91 @@ def real_data_md(results: dict) -> str:
         "| Model (FollowNet, NGSIM) | spacing MSE, m² | collisions per 1000 events |", "|---|---|---|", *ref])
 
 
-def paired_md(results: dict) -> str:
-    """DDPGvRT against every model (and the reference rows), Wilcoxon signed-rank, Holm-corrected."""
+def _names(results: dict) -> dict[str, str]:
+    return {**{m: F.label(m) for m in results["models"]},
+            **{f: r["label"] for f, r in (results.get("floors") or {}).items()}}
+
+
+def _pair_row(r: dict, names: dict[str, str], unit: str, pooled: bool) -> str:
+    a, b = names.get(r["a"], r["a"]), names.get(r["b"], r["b"])
+    note = ""
+    if r.get("direction_differs"):
+        head = "pooled value" if pooled else "headline mean"
+        lower = a if r["headline_difference"] < 0 else b
+        note = (f" **The {head} and the per-{unit} test point opposite ways**: {head} difference "
+                f"{_f(r['headline_difference'], 4)} ({lower} lower).")
+    # per driver, the headline's mean difference is the per-driver mean difference: shown once
+    headline = f" {_f(r.get('headline_difference'), 4)} |" if pooled else ""
+    return (f"| {a} vs {b} | {r['n']} ({r['nonzero']}) | {_f(r.get('mean_difference'), 4)} | "
+            f"{_f(r['median_difference'], 4)} |{headline} {_f(r['statistic'], 1)} | "
+            f"{_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']}{note} |")
+
+
+#: A reference cell's verdict, for the model (its error lower / higher than the reference's).
+SHORT = {"better": "lower", "worse": "higher", "not distinguishable": "n.d."}
+
+
+def references_table_md(results: dict) -> list[str]:
+    """Every model against each reference row, one line per model: the verdict for the model, the
+    median difference per unit and the unadjusted p (tested alone, outside the Holm family)."""
     comp = results.get("comparison") or {}
-    rows = comp.get("paired") or []
-    if not rows:
-        return "_No paired comparison: needs DDPGvRT and at least one other model._"
+    refs = comp.get("paired_references") or []
+    if not refs:
+        return []
     unit = comp.get("unit", "driver")
-    names = {**{m: F.label(m) for m in results["models"]},
-             **{f: r["label"] for f, r in (results.get("floors") or {}).items()}}
-    lines = [f"DDPGvRT against each model, paired over {unit}s on the validation spacing RMSPE "
-             f"({'seeds averaged per driver; ' if unit == 'driver' else ''}Wilcoxon signed-rank, two-sided, "
-             "zero differences dropped; Holm's correction over the model rows; the reference rows are tested "
-             "alone, outside that family). Difference = DDPGvRT minus the other; verdict for DDPGvRT at 5 %.", "",
-             f"| Pair | {unit}s (non-zero) | median difference | Wilcoxon statistic | p | Holm-adjusted p | verdict |",
-             "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        pair = f"DDPGvRT vs {'_reference: ' + names.get(r['model'], r['model']) + '_' if r.get('floor') else names.get(r['model'], r['model'])}"
-        lines.append(f"| {pair} | {r['n']} ({r['nonzero']}) | {_f(r['median_difference'], 4)} | "
-                     f"{_f(r['statistic'], 1)} | {_f(r['p'], 4)} | {_f(r['p_holm'], 4)} | {r['verdict']} |")
+    floors = results.get("floors") or {}
+    cols = [f for f in floors if any(r["b"] == f for r in refs)]
+    cell = {(r["a"], r["b"]): r for r in refs}
+    head = "pooled value" if unit == "period" else "headline mean"
+    lines = ["", "Every model against each reference row, paired over " + unit + "s (tested alone, outside the Holm "
+             "family: the reference rows are yardsticks, not claims about models). Cell: the model's error lower / "
+             f"higher than the reference's, or n.d. (not distinguishable at 5 %, unadjusted p), with the median "
+             f"difference per {unit} (model minus reference) and p; † where the {head}s point the other way.", "",
+             "| Model | " + " | ".join(f"vs {floors[f]['label']}" for f in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for m in dict.fromkeys(r["a"] for r in refs):
+        cells = []
+        for f in cols:
+            r = cell.get((m, f))
+            cells.append("–" if r is None else f"{SHORT[r['verdict']]} ({_f(r['median_difference'], 3)}, p "
+                         f"{_f(r['p'], 3)}){' †' if r.get('direction_differs') else ''}")
+        lines.append(f"| {F.label(m)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def paired_md(results: dict, key: str = "paired", what: str = "spacing") -> str:
+    """Every pair of models, Wilcoxon signed-rank over the paired unit, Holm over all pairs; then
+    every model against each reference row, tested alone."""
+    comp = results.get("comparison") or {}
+    rows = comp.get(key) or []
+    if not rows:
+        return "_No paired comparison: needs at least two models._"
+    unit = comp.get("unit", "driver")
+    pooled = unit == "period"
+    names = _names(results)
+    how = ("seeds averaged per driver; " if unit == "driver" else
+           "each seed rolled out and scored per period, seeds averaged per period; ")
+    lines = [f"Every pair of models, paired over {unit}s on the validation {what} RMSPE ({how}Wilcoxon signed-rank, "
+             f"two-sided, zero differences dropped; Holm's correction over all {len(rows)} pairs). Differences are A "
+             f"minus B, the mean and median over the paired {unit}s (the test's unit)"
+             + (", and the difference of the pooled values printed in the headline (the RMSPE pooled over all "
+                "periods, where long periods weigh more: it can rank a pair otherwise than the per-period test, and "
+                "the row says so)" if pooled else
+                "; the mean difference is the difference of the headline's means (a row says so where the test's "
+                "direction is the other)")
+             + ". Verdict for A at 5 % (Holm-adjusted): better = A's error lower.", "",
+             f"| Pair (A vs B) | {unit}s (non-zero) | mean difference per {unit} | median difference | "
+             + ("pooled value difference | " if pooled else "")
+             + "Wilcoxon statistic | p | Holm-adjusted p | verdict for A |",
+             "|---" * (9 if pooled else 8) + "|"]
+    lines += [_pair_row(r, names, unit, pooled) for r in rows]
     small = [r for r in rows if 0 < r["nonzero"] < 6]
     if small:
         lines += ["", f"With {min(r['nonzero'] for r in small)} non-zero differences the smallest possible two-sided "
                   f"p is {2 / 2 ** min(r['nonzero'] for r in small):.3f}: no pair can be separated at 5 % on so few "
                   f"{unit}s."]
     lines += _holm_floor_note(rows, unit)
+    if key == "paired":
+        lines += references_table_md(results)
     return "\n".join(lines)
 
 
@@ -238,7 +378,7 @@ def _holm_floor(rows: list[dict]) -> tuple[float, int, int] | None:
     paired differences n: the smallest two-sided Wilcoxon p on n differences is 2 / 2**n (every
     difference of one sign), and Holm multiplies the smallest p of m rows by m. None: fewer than
     two model rows (nothing to correct)."""
-    family = [r for r in rows if not r.get("floor") and r.get("p") is not None and np.isfinite(r["p"])]
+    family = [r for r in rows if not r.get("reference_row") and r.get("p") is not None and np.isfinite(r["p"])]
     if len(family) < 2:
         return None
     m, n = len(family), max(r["nonzero"] for r in family)
@@ -254,11 +394,13 @@ def _holm_floor_note(rows: list[dict], unit: str, alpha: float = 0.05) -> list[s
     need = int(np.floor(np.log2(2 * m / alpha))) + 1
     return ["", f"**No model pair can be separated at 5 % by this design:** with at most {n} non-zero paired "
             f"differences the smallest possible two-sided p is 2/2^{n} = {2 / 2 ** n:.4f}, and Holm's correction over "
-            f"{m} model rows makes the smallest possible adjusted p {floor:.3f}. Every verdict here is therefore "
+            f"{m} pairs makes the smallest possible adjusted p {floor:.3f}. Every verdict here is therefore "
             f"'not distinguishable' whatever the errors; separating a pair needs at least {need} {unit}s."]
 
 
-def table4_md(t4: dict | None, t4_ci: dict | None = None) -> str:
+def table4_md(t4: dict | None, t4_ci: dict | None = None, ran: bool = True) -> str:
+    if not ran:
+        return "_Not available: DDPGvRT, the model of the paper's Table 4, did not run (`models=[...]`)._"
     if not t4:
         return "_Not available: needs at least two drivers of each style._"
     lines = ["Mean [95 % CI over calibration drivers of the row's style] of each calibration driver's error on "
@@ -331,17 +473,21 @@ def selection_md(results: dict) -> str:
         "headline or with the other models.", "", *head, *rows[True]])
 
 
-def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
-    rows = [r for r in rows if not r.get("floor")]
-    if not rows:
+def _verdict_sentence(rows: list[dict], what: str, unit: str, model: str = "ddpg_vrt") -> str | None:
+    """The paper's claim that ``model`` is the most accurate, from its pairs in the whole family
+    (every pair of models, Holm over all of them)."""
+    family = [r for r in rows if not r.get("reference_row")]
+    mine = [U.from_side(r, model) for r in family if model in (r["a"], r["b"])]
+    if not mine:
         return None
-    got = _holm_floor(rows)
+    name = F.label(model)
+    got = _holm_floor(family)
     if got is not None and got[0] >= 0.05:
         return (f"**Not testable at this size**: no paired test over {got[2]} {unit}s with Holm's correction over "
-                f"{got[1]} models can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
-                f"whether DDPGvRT's intra-driver validation {what} error is lower than the others'; the means and "
+                f"{got[1]} pairs can reach 5 % (smallest possible adjusted p {got[0]:.3f}), so this run cannot say "
+                f"whether {name}'s intra-driver validation {what} error is lower than the others'; the means and "
                 "intervals in the headline are descriptive only.")
-    groups = {v: [F.label(r["model"]) for r in rows if r["verdict"] == v]
+    groups = {v: [F.label(r["b"]) for r in mine if r["verdict"] == v]
               for v in ("better", "not distinguishable", "worse")}
     parts = []
     if groups["better"]:
@@ -351,10 +497,29 @@ def _verdict_sentence(rows: list[dict], what: str, unit: str) -> str | None:
                      "separate them)")
     if groups["worse"]:
         parts.append(f"higher than that of {', '.join(groups['worse'])}")
-    tag = ("**Supported**" if len(groups["better"]) == len(rows) else
+    tag = ("**Supported**" if len(groups["better"]) == len(mine) else
            "**Not supported**" if not groups["better"] else "**Partly supported**")
-    return (f"{tag}: DDPGvRT's intra-driver validation {what} error is {'; '.join(parts)} "
-            f"(Wilcoxon signed-rank over {unit}s, Holm-corrected, 5 %).")
+    return (f"{tag}: {name}'s intra-driver validation {what} error is {'; '.join(parts)} "
+            f"(Wilcoxon signed-rank over {unit}s, Holm-corrected over all {len(family)} pairs of models, 5 %).")
+
+
+def _reference_sentence(results: dict) -> str | None:
+    """What the generator's law scores, noise off and noisy, as a reference (not a bound)."""
+    floors = results.get("floors") or {}
+    ci = (results.get("comparison") or {}).get("ci") or {}
+    if "oracle_noise_free" not in floors:
+        return None
+
+    def score(name):
+        c = (ci.get(name) or {}).get("intra_spacing_rmspe") or {"mean": floors[name]["intra_mean"]["spacing_rmspe"]["mean"]}
+        draws = floors[name]["intra_mean"]["spacing_rmspe"].get("draws")
+        return _ci(c) + (f" ({len(draws)} noise draws {_f(min(draws))}–{_f(max(draws))})" if draws else "")
+
+    return (f"Reference: the generator's law with its noise off scores {score('oracle_noise_free')} validation "
+            f"spacing RMSPE, the noisy law that generated the data {score('oracle')}; without the reaction delay, "
+            f"noise off {score('memoryless_oracle_noise_free')}, noisy {score('memoryless_oracle')}. The noise-off law "
+            "is the expected-best predictor available, not a proven lower bound: a model can come below it on some "
+            "drivers, and below a noisy draw more easily (the paired tests against each reference row are above).")
 
 
 def conclusions(results: dict) -> list[str]:
@@ -372,12 +537,9 @@ def conclusions(results: dict) -> list[str]:
             line = _verdict_sentence(rows, what, unit)
             if line:
                 out.append(line)
-        for r in (comp.get("paired") or []):
-            if r.get("floor") and r["model"] == "oracle":
-                out.append(f"Reference: the generator's own law scores {_ci(comp['ci'].get('oracle', {}).get('intra_spacing_rmspe'))} "
-                           f"and the memoryless one {_ci(comp['ci'].get('memoryless_oracle', {}).get('intra_spacing_rmspe'))} "
-                           "validation spacing RMSPE: no model can be expected below the first, and a model of the current "
-                           "state alone not below the second.")
+        reference = _reference_sentence(results)
+        if reference:
+            out.append(reference)
         # the headline's means (seeds averaged per driver), not the first seed's
         ci = (comp.get("ci") or {}).get("ddpg_vrt") or {}
         sp = (ci.get("intra_spacing_rmspe") or {}).get("mean", intra("ddpg_vrt"))
@@ -427,7 +589,9 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
     lines = [
         f"# Reproduction of Zhu, Wang & Wang (2018): profile `{results['profile']}`",
         "",
-        f"{results['description']}",
+        *([what_ran_md(results["ran"]), ""] if results.get("ran") else []),
+        f"Profile description (as written for `{results['profile']}`; where it and the line above differ, the line "
+        f"above is what ran): {results['description']}" if results.get("ran") else f"{results['description']}",
         "",
         f"Data: **{d['name']}** (`{d['source']}`): {d['n_drivers']} drivers, {d['n_periods']} periods, "
         f"{d['minutes']:.0f} minutes. Every model is calibrated per driver on its calibration periods and "
@@ -441,16 +605,18 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         "",
         "Intra-driver: each driver's model on its own held-out periods; inter-driver: on all periods of every "
         "other driver. " + _interval_note(results) + " Reference rows: zero acceleration, and on synthetic data "
-        "the generator's own law with each driver's true parameters and noise (oracle) and the same law without "
-        "its reaction delay (memoryless oracle), rolled out by the same simulator.",
+        "the generator's own law with each driver's true parameters, noise off and noisy (mean over seeded noise "
+        "draws), with and without its reaction delay, rolled out by the same simulator (each listed below the table).",
         "",
         headline_md(results),
         "",
-        "## Paired comparison with DDPGvRT",
+        "## Paired comparisons: every pair of models",
         "",
         paired_md(results),
         "",
     ]
+    if (results.get("comparison") or {}).get("paired_speed"):
+        lines += ["### The same on speed", "", paired_md(results, "paired_speed", "speed"), ""]
     at_bounds = bounds_md(results)
     if at_bounds:
         lines += [at_bounds, ""]
@@ -481,6 +647,8 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
               selection_md(results), ""]
     if "fig6" in figs:
         lines += ["## Figure 6: training curves", "", f"![Figure 6]({figs['fig6']})", ""]
+    elif not any(r.get("kind") == "ddpg" for r in results["models"].values()):
+        lines += ["## Figure 6: training curves", "", "_Not drawn: no DDPG model ran._", ""]
     if "fig8" in figs:
         lines += ["## Figure 8: a stable and a dynamic validation period", "", f"![Figure 8]({figs['fig8']})", ""]
     lines += ["## Figure 9: inter-driver matrices", ""]
@@ -489,12 +657,12 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
             lines += [f"![{k}]({figs[k]})", ""]
     lines += ["## Table 4: DDPGvRT inter-driver spacing error by driving style", "",
               table4_md(results["models"].get("ddpg_vrt", {}).get("table4"),
-                        (results.get("comparison") or {}).get("table4")), ""]
+                        (results.get("comparison") or {}).get("table4"), "ddpg_vrt" in results["models"]), ""]
     lines += ["## Adaptivity (section 6.3, Figure 10)", ""]
     if "fig10" in figs:
         lines += [f"![Figure 10]({figs['fig10']})", ""]
     else:
-        lines += ["_Not run: needs the DDPGvRT models and at least three drivers._", ""]
+        lines += [f"_Not run: needs the {F.label(cfg.adaptivity.model)} models and at least three drivers._", ""]
     lines += ["## Collisions", "", collisions_md(results)]
     lines += ["", "## Wall time per stage", ""]
     timings, every = results.get("timings") or {}, results.get("timings_all_invocations")
