@@ -93,6 +93,14 @@ class TrainConfig:
     """Driver to calibrate: its id, its index in the dataset, or ``all`` (every driver, in one job;
     the default, so that a multi-driver file is never quietly reduced to its first driver). An
     exact id wins over an index; in a dataset with numeric ids a number is only ever an id."""
+    drivers_per_job: int = 0
+    """With ``driver=all``: fit only block ``driver_block`` of this many drivers (in the data's
+    driver order), so that a batched kind's drivers can be split into several jobs, e.g. for a
+    cluster (``python -m carfollow.train -m model=ddpg_v drivers_per_job=5 driver_block=0,1,2,3``;
+    job folders ``driver-all-5x<block>``). Each driver's result is that of the unsplit job (DDPG:
+    bitwise; NNa/RNN: to float rounding). 0: every driver in one job."""
+    driver_block: int = 0
+    """Which block of ``drivers_per_job`` drivers this job fits: 0 for the first."""
     seed: int = 0
     """Seed of every random stream of the job."""
     seeds: list[int] = field(default_factory=list)
@@ -165,6 +173,12 @@ class ReproduceConfig:
     """Seeds every seeded model is calibrated with (``make reproduce SEEDS=3`` = ``[0, 1, 2]``); the
     first seed's models feed the adaptivity experiment and the report's single-seed keys.
     Seed-free fits (Loess) run once and serve every seed."""
+    drivers_per_job: int = 0
+    """Split every batched kind's drivers (DDPG, NNa, NNaRT, RNN: ``driver=all``) into jobs of at most
+    this many drivers (``driver-all-<n>x<block>/``), e.g. 1 or 5 on a cluster, where the jobs run side
+    by side and the wall time falls to that of the longest job (docs/slurm.md: the makespan table).
+    Each driver's result is the unsplit run's. 0 (default): one job per model, the best on one
+    machine, where the lockstep trainer batches all drivers."""
     seed_jobs: bool = False
     """One calibration job per seed also for the kinds that batch seeds in one process (DDPG, NNa,
     RNN): for a cluster launcher (``launcher=slurm``), where separate jobs run in parallel."""
@@ -303,6 +317,14 @@ class TrafficConfig:
     """Progress bars on the long rollouts."""
 
 
+def driver_folder(driver, drivers_per_job=0, driver_block=0) -> str:
+    """A job's folder name for its drivers: ``driver-<d>``, or ``driver-all-<n>x<block>`` for block
+    ``driver_block`` of ``drivers_per_job`` drivers (the resolver ``${driver_folder:...}`` in
+    conf/train.yaml)."""
+    n = int(drivers_per_job or 0)
+    return f"driver-{driver}" if n <= 0 else f"driver-{driver}-{n}x{int(driver_block)}"
+
+
 def seed_folder(seed, seeds=()) -> str:
     """A job's folder name for its seeds: ``seed-<s>`` for one, ``seeds-<a>-<b>...`` for several
     (the resolver ``${seed_folder:${seed},${seeds}}`` in conf/train.yaml)."""
@@ -327,6 +349,7 @@ def register_configs() -> ConfigStore:
 
     load_all()
     OmegaConf.register_new_resolver("seed_folder", seed_folder, replace=True)
+    OmegaConf.register_new_resolver("driver_folder", driver_folder, replace=True)
     if not OmegaConf.has_resolver("carfollow.data_name"):
         OmegaConf.register_new_resolver("carfollow.data_name", custom_data_name)
     cs = ConfigStore.instance()

@@ -42,7 +42,7 @@ from . import fingerprint as fp
 from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
-from .errors import JobRefused, full_errors, reported
+from .errors import ConfigError, JobRefused, full_errors, reported
 from .experiments import adaptivity, sweep, validation
 from .experiments.comparison import comparison_stage
 from .experiments.floors import floors_stage
@@ -75,26 +75,37 @@ def describe_stage(ds: Dataset, out: Path) -> dict:
     return result
 
 
+#: Launchers whose jobs run elsewhere (a cluster): every sweep is submitted at once.
+CLUSTER_LAUNCHERS = ("slurm", "submitit_local")
+
+
 def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
     """Sweeps of calibration jobs: the kinds fitted per driver (one job per driver and seed) and
-    the kinds that batch all drivers in one job (``driver=all``; DDPG, NNa and RNN also batch the
-    seeds, ``seeds=[...]``, unless ``seed_jobs``); seed-free kinds (Loess) run for the first seed
-    only and serve every seed. Each sweep spans several models. Returns sweep.collect()'s dict
-    with every seed of ``cfg.seeds`` under ``per_seed``."""
+    the kinds that batch all drivers in one job (``driver=all``, or blocks of ``drivers_per_job``
+    drivers; DDPG, NNa and RNN also batch the seeds, ``seeds=[...]``, unless ``seed_jobs``);
+    seed-free kinds (Loess) run for the first seed only and serve every seed. Each sweep spans
+    several models. On one machine the sweeps run one after the other (each uses the machine's
+    cores); with a cluster launcher they are submitted together, so IDM's jobs run beside DDPG's.
+    Returns sweep.collect()'s dict with every seed of ``cfg.seeds`` under ``per_seed``."""
     seeds = [int(s) for s in cfg.seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds={seeds}: give at least one seed, each once")
+    per_job = int(cfg.drivers_per_job)
+    if per_job < 0:
+        raise ConfigError(f"drivers_per_job={per_job}: give 0 (no split) or a number of drivers")
+    n_blocks = -(-len(ds.drivers) // per_job) if per_job else 1
     sweeps: dict[tuple, list[str]] = {}  # (per driver, seeds, together) -> models
     for m in cfg.models:
         kind = get_kind(model_kind(m))
         own = tuple(seeds) if kind.uses_seed else (seeds[0],)
         together = kind.fit_many is not None and not cfg.seed_jobs and len(own) > 1
         sweeps.setdefault((kind.kind in cfg.job_per_driver, own, together), []).append(m)
-    jobs = []
+    jobs, commands = [], []
     for (per_driver, own, together), models in sweeps.items():
         drivers = ds.drivers if per_driver else ["all"]
-        pending = [sweep.Job(m, d, own if together else (s,)) for m in models for d in drivers
-                   for s in ((None,) if together else own)]
+        split = 0 if per_driver or n_blocks < 2 else per_job
+        pending = [sweep.Job(m, d, own if together else (s,), per_job=split, block=b) for m in models for d in drivers
+                   for s in ((None,) if together else own) for b in (range(n_blocks) if split else (0,))]
         jobs += pending
         todo = [j for j in pending if not _job_current(cfg, j, runs)]
         if pending and not todo:
@@ -102,11 +113,18 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
                      len(pending))
         if todo:
             # redo_changed: a job of other inputs (data, settings, code) is redone, a matching one reused
-            sweep.run_sweep(sorted({j.model for j in todo}, key=list(cfg.models).index),
-                            sorted({j.driver for j in todo}, key=_natural),
-                            sorted({s for j in todo for s in j.seeds}, key=seeds.index), runs, cfg.data,
-                            cfg.launcher, cfg.overrides, cfg.threads, cfg.progress, extra=[*cfg.launcher_args, "redo_changed=true"],
-                            together=together, selection_holdout=cfg.selection_holdout)
+            commands.append(sweep.sweep_command(
+                sorted({j.model for j in todo}, key=list(cfg.models).index), sorted({j.driver for j in todo}, key=_natural),
+                sorted({s for j in todo for s in j.seeds}, key=seeds.index), runs, cfg.data, cfg.launcher, cfg.overrides,
+                cfg.threads, cfg.progress, extra=[*cfg.launcher_args, "redo_changed=true"], together=together,
+                selection_holdout=cfg.selection_holdout, drivers_per_job=split,
+                blocks=tuple(sorted({j.block for j in todo}))))
+    env = sweep.sweep_env(cfg.threads)
+    if cfg.launcher in CLUSTER_LAUNCHERS:
+        sweep.run_in_groups(commands, env)
+    else:
+        for cmd in commands:
+            sweep.run_in_groups([cmd], env)
     fitted = sweep.collect(jobs, runs, cfg.data.name)
     for entry in fitted.values():
         have = entry["per_seed"]
@@ -128,7 +146,8 @@ def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
     if edited:
         log.warning("%s: %s; the job is redone", path.parent, edited)
         return False
-    overrides = [f"model={job.model}", f"driver={job.driver}", *sweep.seed_overrides(job.seeds, together=True),
+    overrides = [f"model={job.model}", f"driver={job.driver}", *job.block_overrides(),
+                 *sweep.seed_overrides(job.seeds, together=True),
                  f"selection_holdout={float(cfg.selection_holdout)}", *sweep.data_overrides(cfg.data),
                  sweep.tweaks_override(cfg.overrides), *(a for a in cfg.launcher_args if not a.startswith("hydra"))]
     changed = fp.changes(read_ledger(path, {}).get("fingerprint"), job_fingerprint(_compose_train(overrides)))

@@ -66,6 +66,19 @@ def resolve_drivers(ds: Dataset, driver: str) -> list[str]:
                         f"{' ...' if len(ds.drivers) > 8 else ''}{also}")
 
 
+def driver_block(drivers: list[str], cfg: DictConfig) -> list[str]:
+    """Block ``driver_block`` of ``drivers_per_job`` drivers (``driver=all`` only), or all of them."""
+    n, k = int(cfg.drivers_per_job), int(cfg.driver_block)
+    if n <= 0:
+        return drivers
+    if str(cfg.driver) != "all":
+        raise ConfigError(f"drivers_per_job={n} splits driver=all into blocks; driver={cfg.driver} names one driver")
+    blocks = -(-len(drivers) // n)
+    if not 0 <= k < blocks:
+        raise ConfigError(f"driver_block={k}: {len(drivers)} drivers in blocks of {n} are blocks 0..{blocks - 1}")
+    return drivers[k * n:(k + 1) * n]
+
+
 class UnknownDriver(ConfigError, KeyError):
     """``driver=`` names no driver of the data (a KeyError, as a lookup that failed)."""
 
@@ -195,7 +208,7 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     (out_dir / "config.yaml").write_text(config_yaml)
 
     ds = dataset_from_config(cfg.data)
-    drivers = resolve_drivers(ds, cfg.driver)
+    drivers = driver_block(resolve_drivers(ds, cfg.driver), cfg)
     seeds = job_seeds(cfg)
     folders = seed_dirs(out_dir, seeds)
     cal, val = (ds.select(drivers, split=s) for s in ("calibration", "validation"))

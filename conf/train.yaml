@@ -13,9 +13,9 @@ threads: 1
 # that a finished job is recognised and skipped, and an interrupted one resumes in place.
 hydra:
   run:
-    dir: ${paths.root}/${data.name}/${model.name}/driver-${driver}/${seed_folder:${seed},${seeds}}
+    dir: ${paths.root}/${data.name}/${model.name}/${driver_folder:${driver},${drivers_per_job},${driver_block}}/${seed_folder:${seed},${seeds}}
   sweep:
     dir: ${paths.root}
-    subdir: ${data.name}/${model.name}/driver-${driver}/${seed_folder:${seed},${seeds}}
+    subdir: ${data.name}/${model.name}/${driver_folder:${driver},${drivers_per_job},${driver_block}}/${seed_folder:${seed},${seeds}}
   job:
     chdir: false

@@ -5,6 +5,15 @@
     python experiments/bench_lockstep.py                        # RT shapes (history 10, 100 hidden)
     python experiments/bench_lockstep.py --history 1 --hidden 30   # DDPGv / DDPGs shapes
     python experiments/bench_lockstep.py --agents 1 3 20        # other K
+    python experiments/bench_lockstep.py --packings             # 3 seeds of 20 drivers: how to pack them
+
+``--packings`` times, side by side in one run, the full-scale sweep's shapes (20 drivers per
+variant) with 1 seed (one trainer of 20) against 3 seeds packed as 3 trainers of 20 (what
+``max_agents_per_batch=20`` gives), 2 trainers of 30 and 1 trainer of 60, for the reaction-time
+shapes and the current-state ones (``--history 1 --hidden 30``, DDPGs/DDPGv), and prints each
+packing's cost as a multiple of one seed's. On a machine of C cores the sweep's variant jobs run
+C at a time, so its wall time is that CPU time over the cores, whatever the packing: the
+ratio is what 3 seeds cost against one (``--repeat`` takes the fastest of several runs).
 
 What is timed: one learning episode after replay start (every agent-step is an environment step
 plus one DDPG update on a minibatch of 256), on deterministic stand-in periods (4 x 40 s per
@@ -48,17 +57,47 @@ def measure(K: int, history: int, hidden: int) -> dict:
     return {"K": K, "agent_steps": steps, "cpu_s": cpu, "agent_rate": steps / cpu, "lockstep_rate": steps / K / cpu}
 
 
+#: 3 seeds x 20 drivers as trainers of these sizes (what max_agents_per_batch=20, 30, 60 give).
+PACKINGS = {"1 seed: 1 trainer of 20": (20,), "3 seeds: 3 trainers of 20": (20, 20, 20),
+            "3 seeds: 2 trainers of 30": (30, 30), "3 seeds: 1 trainer of 60": (60,)}
+
+
+def packings(history: int, hidden: int, repeat: int) -> None:
+    """Each packing's CPU time for the same learning steps per agent, as a multiple of one seed's."""
+    cost = {}
+    for K in sorted({k for sizes in PACKINGS.values() for k in sizes}):
+        runs = [measure(K, history, hidden) for _ in range(repeat)]
+        cost[K] = min(r["cpu_s"] / r["agent_steps"] for r in runs) * K  # CPU s per step of all K agents
+    one = cost[20]
+    print(f"\nhistory {history}, {hidden} hidden units: one learning episode per trainer, fastest of {repeat}, "
+          "CPU time per step of every agent of the packing\n")
+    print(f"{'packing':28s} {'CPU ms / lockstep step':>23s} {'x one seed':>11s}")
+    rows = {}
+    for name, sizes in PACKINGS.items():
+        total = sum(cost[k] for k in sizes)
+        rows[name] = total / one
+        print(f"{name:28s} {1e3 * total:23.2f} {total / one:10.2f}x")
+    best = min((n for n in rows if n.startswith("3")), key=rows.get)
+    print(f"\ncheapest for 3 seeds: {best} ({rows[best]:.2f}x one seed; 3.00x: packing gains nothing)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--agents", type=int, nargs="+", default=[1, 3, 6, 18, 20])
     ap.add_argument("--history", type=int, default=10)
     ap.add_argument("--hidden", type=int, default=100)
+    ap.add_argument("--packings", action="store_true", help="3 seeds of 20 drivers packed several ways (above)")
+    ap.add_argument("--repeat", type=int, default=2, help="with --packings: runs per trainer size, fastest kept")
     args = ap.parse_args()
 
     from carfollow.runtime import keep_freed_memory, set_threads
 
     set_threads(1)
     keep_freed_memory()
+    if args.packings:
+        packings(10, 100, args.repeat)
+        packings(1, 30, args.repeat)
+        return
     rows = [measure(K, args.history, args.hidden) for K in args.agents]
     base = next((r for r in rows if r["K"] == 1), None)
     print(f"\nhistory {args.history}, {args.hidden} hidden units, one learning episode, CPU time:\n")

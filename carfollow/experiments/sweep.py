@@ -19,7 +19,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from ..config import seed_folder
+from ..config import driver_folder, seed_folder
 from ..train import per_seed_results
 
 log = logging.getLogger(__name__)
@@ -49,13 +49,20 @@ class Job:
     driver: str
     seeds: tuple[int, ...]
     """The seeds the job trains: one (``seed=<s>``) or several in one process (``seeds=[...]``)."""
+    per_job: int = 0
+    """With ``driver='all'``: the job fits block ``block`` of this many drivers (0: all of them)."""
+    block: int = 0
 
     def __post_init__(self):
         self.seeds = (int(self.seeds),) if isinstance(self.seeds, int) else tuple(int(s) for s in self.seeds)
 
     def folder(self, runs: Path, data_name: str) -> Path:
         """Mirror of ``hydra.sweep.subdir`` in conf/train.yaml."""
-        return runs / data_name / self.model / f"driver-{self.driver}" / seed_folder(self.seeds[0], self.seeds)
+        return (runs / data_name / self.model / driver_folder(self.driver, self.per_job, self.block)
+                / seed_folder(self.seeds[0], self.seeds))
+
+    def block_overrides(self) -> list[str]:
+        return [f"drivers_per_job={self.per_job}", f"driver_block={self.block}"] if self.per_job else []
 
 
 def tweaks_override(overrides) -> str:
@@ -72,24 +79,38 @@ def seed_overrides(seeds, together: bool) -> list[str]:
     return [f"seed={','.join(map(str, seeds))}"]
 
 
-def run_sweep(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
-              overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
-              env: dict | None = None, together: bool = False, selection_holdout: float | None = None) -> None:
-    """One multirun over ``models`` x ``drivers`` x ``seeds`` (joined with commas, Hydra's sweep
-    syntax; ``together``: the seeds in one job per model and driver); ``overrides`` are the
+def sweep_command(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
+                  overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
+                  together: bool = False, selection_holdout: float | None = None,
+                  drivers_per_job: int = 0, blocks: tuple[int, ...] = ()) -> list[str]:
+    """The command of one multirun over ``models`` x ``drivers`` x ``seeds`` (joined with commas,
+    Hydra's sweep syntax; ``together``: the seeds in one job per model and driver) x, with
+    ``drivers_per_job``, the driver ``blocks`` of ``driver=all``; ``overrides`` are the
     per-kind model settings, ``selection_holdout`` the run's selection slice (every job the same),
     ``extra`` any further train overrides."""
+    holdout = [] if selection_holdout is None else [f"selection_holdout={float(selection_holdout)}"]
+    split = ([f"drivers_per_job={drivers_per_job}", f"driver_block={','.join(map(str, blocks))}"]
+             if drivers_per_job > 0 else [])
+    return [sys.executable, "-m", "carfollow.train", "-m",
+            f"model={','.join(models)}", f"driver={','.join(drivers)}", *seed_overrides(seeds, together), *split,
+            *holdout, f"paths.root={_value(str(runs))}", f"threads={threads}", f"progress={str(progress).lower()}",
+            f"hydra/launcher={launcher}", *data_overrides(data_cfg), tweaks_override(overrides), *extra]
+
+
+def run_sweep(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
+              overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
+              env: dict | None = None, together: bool = False, selection_holdout: float | None = None,
+              drivers_per_job: int = 0, blocks: tuple[int, ...] = ()) -> None:
+    """Run one multirun (:func:`sweep_command`) and wait for it."""
     if not models:
         return
-    holdout = [] if selection_holdout is None else [f"selection_holdout={float(selection_holdout)}"]
-    cmd = [sys.executable, "-m", "carfollow.train", "-m",
-           f"model={','.join(models)}", f"driver={','.join(drivers)}", *seed_overrides(seeds, together), *holdout,
-           f"paths.root={_value(str(runs))}", f"threads={threads}", f"progress={str(progress).lower()}",
-           f"hydra/launcher={launcher}", *data_overrides(data_cfg), tweaks_override(overrides), *extra]
-    log.info("sweep: %s", " ".join(cmd[3:6]))
-    log.debug("command: %s", " ".join(cmd))
-    full_env = {**os.environ, "OMP_NUM_THREADS": str(threads), **(env or {})}
-    run_in_group(cmd, full_env)
+    cmd = sweep_command(models, drivers, seeds, runs, data_cfg, launcher, overrides, threads, progress, extra,
+                        together, selection_holdout, drivers_per_job, blocks)
+    run_in_groups([cmd], sweep_env(threads, env))
+
+
+def sweep_env(threads: int, env: dict | None = None) -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": str(threads), **(env or {})}
 
 
 # Ends a sweep's process group when the process that started it dies without doing so itself
@@ -113,24 +134,40 @@ for sig in (signal.SIGTERM, signal.SIGKILL):
 
 
 def run_in_group(cmd: list[str], env: dict | None = None, grace: float = 10.0) -> None:
-    """Run ``cmd`` in a process group of its own and wait for it. If the wait is interrupted
-    (Ctrl-C, or SIGTERM turned into KeyboardInterrupt by the pipeline), the whole group is ended,
-    not just ``cmd``: the joblib launcher's worker processes outlive a killed parent and would
-    go on training, racing a resumed run for the same checkpoints. If this process is killed
-    outright (``kill -9``), a watchdog process ends the group."""
-    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
-    watchdog = subprocess.Popen([sys.executable, "-c", WATCHDOG, str(os.getpid()), str(proc.pid), str(grace)],
-                                start_new_session=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    """:func:`run_in_groups` of one command."""
+    run_in_groups([cmd], env, grace)
+
+
+def run_in_groups(cmds: list[list[str]], env: dict | None = None, grace: float = 10.0) -> None:
+    """Run the commands side by side, each in a process group of its own, and wait for all of them
+    (a cluster launcher's sweeps: every job is submitted at once). If the wait is interrupted
+    (Ctrl-C, or SIGTERM turned into KeyboardInterrupt by the pipeline), every group is ended, not
+    just its command: the joblib launcher's worker processes outlive a killed parent and would go
+    on training, racing a resumed run for the same checkpoints. If this process is killed outright
+    (``kill -9``), a watchdog process per group ends it. A command that fails raises
+    CalledProcessError once all have ended."""
+    procs, watchdogs = [], []
     try:
-        rc = proc.wait()
+        for cmd in cmds:
+            log.info("sweep: %s", " ".join(cmd[3:6]))
+            log.debug("command: %s", " ".join(cmd))
+            proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+            procs.append(proc)
+            watchdogs.append(subprocess.Popen([sys.executable, "-c", WATCHDOG, str(os.getpid()), str(proc.pid),
+                                               str(grace)], start_new_session=True, stdin=subprocess.DEVNULL,
+                                              stdout=subprocess.DEVNULL))
+        codes = [proc.wait() for proc in procs]
     except BaseException:
-        stop_group(proc, grace)
+        for proc in procs:
+            stop_group(proc, grace)
         raise
     finally:
-        watchdog.kill()
-        watchdog.wait()
-    if rc:
-        raise subprocess.CalledProcessError(rc, cmd)
+        for w in watchdogs:
+            w.kill()
+            w.wait()
+    for cmd, rc in zip(cmds, codes):
+        if rc:
+            raise subprocess.CalledProcessError(rc, cmd)
 
 
 def stop_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
