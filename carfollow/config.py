@@ -205,21 +205,28 @@ class StringStabilityConfig:
     speeds: list[float] = field(default_factory=lambda: [5.0, 10.0, 15.0, 20.0])
     """Equilibrium speeds tested, m/s."""
     n_vehicles: int = 10
-    """Followers in the platoon (at least 10)."""
+    """Followers in the braking-pulse platoon (at least 10)."""
     warmup: float = 60.0
     """Seconds at the equilibrium speed before the perturbation (the platoon settles)."""
     duration: float = 240.0
-    """Seconds simulated after the warm-up."""
+    """Seconds simulated after the warm-up (braking pulse)."""
     pulse_decel: float = 0.5
     """Braking pulse: the leader brakes at this rate (m/s^2) ..."""
     pulse_seconds: float = 2.0
     """... for this long, then accelerates back at the same rate (a dip of decel x seconds m/s)."""
-    sine_amplitude: float = 0.5
-    """Sinusoidal perturbations: the leader's speed amplitude, m/s ..."""
-    sine_periods: list[float] = field(default_factory=lambda: [15.0, 30.0, 60.0])
-    """... and their periods, s (IDM's instability is at long periods: docs/traffic.md)."""
-    tolerance: float = 0.005
-    """A growth per vehicle above 1 + tolerance is unstable."""
+    band: list[float] = field(default_factory=lambda: [10.0, 600.0])
+    """Frequency sweep: shortest and longest period, s (car-following instability lives in this band)."""
+    band_points: int = 17
+    """Log-spaced periods of the sweep (rounded to whole time steps)."""
+    sine_amplitude: float = 0.01
+    """Sweep: the leader's speed amplitude, m/s; small, so the gain is the linear one (docs/traffic.md)."""
+    settle: float = 300.0
+    """Sweep: seconds after the sinusoid starts before its gain is measured (the transient decays)."""
+    cycles: int = 2
+    """Sweep: whole periods of the longest period measured after ``settle`` (shorter ones get more)."""
+    tolerance: float = 1e-6
+    """Unstable when the sweep's peak gain exceeds 1 + tolerance (its measured error is below 4e-8
+    wherever the gain is near 1: docs/traffic.md)."""
 
 
 @dataclass

@@ -41,16 +41,99 @@ def test_linear_criterion_derivatives_match_finite_differences():
     assert (acc(v, h, s) - acc(v, -h, s)) / (2 * h) == pytest.approx(lin["f_dv"], rel=1e-5)
 
 
-def test_string_stable_and_unstable_idm_classified():
-    cfg = StringStabilityConfig(speeds=[5.0, 10.0], n_vehicles=10, warmup=30.0, duration=180.0,
-                                sine_periods=[30.0, 60.0])
-    unstable, stable = string_stability_many([IDMPolicy(torch.tensor([UNSTABLE])), IDMPolicy(torch.tensor([STABLE]))], cfg)
-    assert [r["verdict"] for r in unstable] == ["unstable", "unstable"]
-    assert [r["verdict"] for r in stable] == ["stable", "stable"]
-    for r in stable:  # a stable platoon damps every perturbation from vehicle to vehicle
-        assert all(e["growth"] < 1.0 for e in r["perturbations"].values())
-    for r in unstable:  # the long-period oscillation grows
-        assert r["perturbations"]["sine 60 s"]["growth"] > 1.01
+# Two sets the three-period check of 15, 30 and 60 s called stable at 20 m/s although the criterion
+# is negative there (issue 26): their unstable bands peak at periods of about 95 s and 320 s.
+NEAR_NEUTRAL_1 = (33.3, 1.6, 0.73, 1.67, 4.0, 2.0)  # criterion -0.0051 at 20 m/s
+NEAR_NEUTRAL_2 = (33.3, 1.0, 1.0, 1.5, 4.0, 2.0)  # criterion -0.0004 at 20 m/s, peak gain 1.00001
+SETS = {"unstable": UNSTABLE, "stable": STABLE, "near_neutral_1": NEAR_NEUTRAL_1, "near_neutral_2": NEAR_NEUTRAL_2}
+
+
+@pytest.fixture(scope="module")
+def default_verdicts():
+    """The default StringStabilityConfig (speeds 5-20 m/s, 17 periods of 10-600 s) on the four sets."""
+    pols = [IDMPolicy(torch.tensor([p], dtype=torch.float64)) for p in SETS.values()]
+    return dict(zip(SETS, string_stability_many(pols, StringStabilityConfig())))
+
+
+def test_near_neutral_idm_sets_are_unstable_at_20_m_s_with_the_default_config(default_verdicts):
+    for name in ("near_neutral_1", "near_neutral_2"):
+        at20 = next(r for r in default_verdicts[name] if r["speed"] == 20.0)
+        assert idm_linear_criterion(SETS[name], 20.0)["criterion"] < 0
+        assert at20["verdict"] == "unstable", name
+        assert at20["sweep"]["peak_gain"] > 1.0 + 1e-6
+    deep = next(r for r in default_verdicts["near_neutral_2"] if r["speed"] == 20.0)["sweep"]
+    assert 200.0 < deep["peak_period"] < 500.0 and deep["peak_gain"] < 1.0001  # a long, shallow band
+
+
+def test_idm_verdict_is_the_sign_of_the_linear_criterion_at_every_speed(default_verdicts):
+    for name, rows in default_verdicts.items():
+        assert [r["speed"] for r in rows] == [5.0, 10.0, 15.0, 20.0]
+        for r in rows:
+            criterion = idm_linear_criterion(SETS[name], r["speed"])["criterion"]
+            assert r["verdict"] == ("stable" if criterion >= 0 else "unstable"), (name, r["speed"], criterion)
+
+
+def test_stable_set_damps_every_period_of_the_band(default_verdicts):
+    for r in default_verdicts["stable"]:
+        assert r["verdict"] == "stable" and r["collisions"] == 0
+        assert max(r["sweep"]["gains"]) < 1.0 and r["pulse"]["growth"] < 1.0
+        assert r["sweep"]["peak_period"] == 600.0  # gains rise towards 1 only for ever longer waves
+
+
+def test_sweep_equals_the_linearised_transfer_function(default_verdicts):
+    # the simulated sweep (0.01 m/s) against the exact transfer function of the linearised discrete
+    # update: the nonlinear part is O(amplitude^2), below 1e-7 at every peak within 1% of 1
+    for rows in default_verdicts.values():
+        for r in rows:
+            sim, lin = np.array(r["sweep"]["gains"]), np.array(r["linear"]["gains"])
+            assert np.abs(sim - lin).max() < 2e-5
+            j = int(np.argmax(sim))
+            if abs(sim[j] - 1.0) < 0.01:  # a near-neutral peak: where the verdict is decided
+                assert abs(sim[j] - lin[j]) < 1e-7
+            assert r["linear"]["peak_gain"] >= r["sweep"]["peak_gain"] - 1e-7  # the dense grid finds the true peak
+
+
+def test_linearised_transfer_function_of_the_idm_matches_the_continuous_theory():
+    # at long periods the discrete update is the continuous model: |G| = |f_s + i w f_dv| / |f_s - w^2 + i w (f_dv - f_v)|
+    from carfollow.traffic.stability import linear_transfer
+
+    lin = idm_linear_criterion(UNSTABLE, 10.0)
+    res = linear_transfer(IDMPolicy(torch.tensor([UNSTABLE], dtype=torch.float64)), 10.0, lin["gap"], [300.0, 600.0])
+    for P, g in zip((300.0, 600.0), res["gains"]):
+        w = 2 * math.pi / P
+        cont = abs(complex(lin["f_s"], w * lin["f_dv"]) / complex(lin["f_s"] - w * w, w * (lin["f_dv"] - lin["f_v"])))
+        assert g == pytest.approx(cont, abs=2e-5)
+    lags, chans = np.array(res["jacobian"]).shape
+    assert (lags, chans) == (1, 3)
+    assert np.array(res["jacobian"])[0] == pytest.approx([lin["f_v"], lin["f_dv"], lin["f_s"]], rel=1e-6)
+
+
+def test_reaction_time_and_recurrent_policies_get_a_sweep():
+    from carfollow.models.nets import BatchedMLP, generators
+    from carfollow.models.nna import MLPPolicy
+    from carfollow.models.rnn import RNNNet, RNNPolicy
+
+    cfg = StringStabilityConfig(speeds=[10.0], band=[20.0, 200.0], band_points=3, settle=60.0, cycles=1,
+                                warmup=20.0, duration=60.0, n_vehicles=3)
+    rt = MLPPolicy(BatchedMLP(1, 30, 20, 1, generators([2])).requires_grad_(False), 10, 3.0)
+    rnn = RNNPolicy(RNNNet(1, 8, generators([5])).requires_grad_(False), 3.0)
+    rt_res, rnn_res = (r[0] for r in string_stability_many([rt, rnn], cfg))
+    for r in (rt_res, rnn_res):
+        assert len(r["sweep"]["gains"]) == 3 and r["verdict"] in ("stable", "unstable")
+    assert np.array(rt_res["linear"]["jacobian"]).shape == (10, 3)  # a lag per step of the 1 s window
+    assert rnn_res["linear"] is None  # recurrent memory: no finite window to linearise
+
+
+def test_band_periods_are_log_spaced_whole_steps():
+    from carfollow.traffic.stability import band_periods
+
+    periods = band_periods(StringStabilityConfig())
+    assert periods[0] == 10.0 and periods[-1] == 600.0 and len(periods) == 17
+    assert all(abs(p * 10 - round(p * 10)) < 1e-9 for p in periods)
+    ratios = np.diff(np.log(periods))
+    assert ratios.max() - ratios.min() < 0.01
+    with pytest.raises(ValueError, match="band"):
+        band_periods(StringStabilityConfig(band=[600.0, 10.0]))
 
 
 def test_ring_waves_form_only_for_the_unstable_idm():
@@ -107,7 +190,7 @@ def test_traffic_job_writes_the_report_section(tmp_path):
         cfg = compose("traffic", overrides=[
             f"report={report}", f"paths.root={tmp_path}", "progress=false",
             "string_stability.speeds=[8.0]", "string_stability.duration=60", "string_stability.warmup=10",
-            "string_stability.sine_periods=[20.0]", "ring.duration=120", "ring.transient=60",
+            "string_stability.band=[20.0,40.0]", "string_stability.band_points=2", "string_stability.settle=30", "ring.duration=120", "ring.transient=60",
             "mix.shares=[0.0,1.0]", "mix.densities=[60.0,95.65]", "mix.draws=1",
             f"platoon.path={tmp_path / 'platoons'}", "platoon.runs=2", "platoon.seconds=30", "platoon.split=all"])
     res = run(cfg, report)

@@ -22,8 +22,9 @@ def _median(xs) -> float:
 
 
 def string_table(models: dict) -> list[str]:
-    lines = ["| model | v_e (m/s) | unstable drivers | median growth, pulse L2 | median growth, sine (worst period) | collisions |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| model | v_e (m/s) | unstable drivers | peak gain, median | worst driver: peak gain at period (s) "
+             "| linearised peak, median | pulse L2 growth, median | collisions |",
+             "|---|---|---|---|---|---|---|---|"]
     for m, e in models.items():
         per = e.get("string_stability") or {}
         if not per:
@@ -32,10 +33,13 @@ def string_table(models: dict) -> list[str]:
         for k in range(n_speeds):
             rows = [per[d][k] for d in per]
             unstable = sum(r["verdict"] == "unstable" for r in rows)
-            pulse = _median([r["perturbations"]["pulse"]["growth"] for r in rows])
-            sines = [max(v["growth"] for name, v in r["perturbations"].items() if name != "pulse") for r in rows]
-            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)} | {_f(pulse, 3)} | "
-                         f"{_f(_median(sines), 3)} | {sum(r['collisions'] for r in rows)} |")
+            peaks = [r["sweep"]["peak_gain"] for r in rows]
+            worst = max(rows, key=lambda r: r["sweep"]["peak_gain"] if math.isfinite(r["sweep"]["peak_gain"]) else math.inf)
+            linear = [r["linear"]["peak_gain"] for r in rows if r.get("linear")]
+            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)} | {_f(_median(peaks), 5)} | "
+                         f"{_f(worst['sweep']['peak_gain'], 5)} at {worst['sweep']['peak_period']:g} | "
+                         f"{_f(_median(linear), 5) if linear else '-'} | {_f(_median([r['pulse']['growth'] for r in rows]), 3)} "
+                         f"| {sum(r['collisions'] for r in rows)} |")
     return lines
 
 
@@ -91,12 +95,15 @@ def write_traffic_report(res: dict, out: Path) -> Path:
              "(`carfollow.sim.chain`, the paper's Eq. 3 for every vehicle); formulas and sources in docs/traffic.md. "
              f"Wall time {res['timings']['total']:.0f} s.", "",
              "## String stability", "",
-             f"Platoons of {ss['n_vehicles']} followers of one driver's model at its equilibrium gap; after "
-             f"{ss['warmup']:g} s the leader brakes at {ss['pulse_decel']:g} m/s^2 for {ss['pulse_seconds']:g} s and back, "
-             f"or oscillates by {ss['sine_amplitude']:g} m/s with periods {', '.join(f'{p:g}' for p in ss['sine_periods'])} s. "
-             "Growth: the geometric mean, over the platoon, of the ratio of the speed-deviation norm (pulse: L2; sine: "
-             f"amplitude) from vehicle i-1 to i; unstable when a growth exceeds 1 + {ss['tolerance']:g} or a vehicle collides. "
-             "One row per model and equilibrium speed, over its drivers.", ""]
+             f"Frequency sweep: one follower of a driver's model at its equilibrium gap; after {ss['warmup']:g} s the "
+             f"leader oscillates by {ss['sine_amplitude']:g} m/s with each of {ss['band_points']} log-spaced periods "
+             f"from {ss['band'][0]:g} to {ss['band'][1]:g} s; after {ss['settle']:g} s more, the gain is the follower's "
+             "speed amplitude over the leader's at that frequency (the car-to-car transfer function). Unstable when the "
+             f"peak gain over the band exceeds 1 + {ss['tolerance']:g} or a vehicle collides. Linearised peak: the exact "
+             "transfer function of the model's linearised update on a dense grid (the check; '-' for recurrent models). "
+             f"Pulse: {ss['n_vehicles']} followers, the leader brakes at {ss['pulse_decel']:g} m/s^2 for "
+             f"{ss['pulse_seconds']:g} s and back; growth = geometric mean of the L2-norm ratio per vehicle (reported, "
+             "not the verdict). One row per model and equilibrium speed, over its drivers.", ""]
     lines += string_table(models)
     lines += ["", "## Stop-and-go waves on the ring", "",
               f"{rc['vehicles']} vehicles of one driver's model ({rc['vehicle_length']:g} m long) on a {rc['length']:g} m "
