@@ -2,7 +2,9 @@
 
 Synthetic replayed leaders (one braking to a stop), SUMO's own IDM from an exported vType, and
 package policies (freshly initialised NNa / NNaRT / RNN networks, the IDM) driving SUMO vehicles
-through libsumo; then SUMO's IDM on the 22-vehicle, 230 m ring against the package's Eq. 1-3.
+through libsumo; then SUMO's IDM on the 22-vehicle, 230 m ring for 600 s against the package's ring,
+in calm traffic and with stop-and-go waves, where SUMO also brakes for the next edge's rearmost
+vehicle (carfollow/sumo/next_edge.py): the ring with that rule added is printed beside.
 Prints the largest speed and spacing differences in float64. Needs `make setup-sumo`.
 """
 
@@ -24,10 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from carfollow.models.checkpoint import load_policy  # noqa: E402
 from carfollow.models.idm import PARAM_NAMES, IDMPolicy  # noqa: E402
-from carfollow.sim.simulator import kinematic_step, simulate  # noqa: E402
+from carfollow.sim.simulator import simulate  # noqa: E402
 from carfollow.sumo import sumo_ring_idm  # noqa: E402
+from carfollow.sumo.next_edge import ring_agreement  # noqa: E402
 from carfollow.sumo.replay import replay  # noqa: E402
-from tests.test_sumo import AGGRESSIVE, CONSERVATIVE, _nna_checkpoint, _rnn_checkpoint, periods  # noqa: E402
+from tests.test_sumo import AGGRESSIVE, CONSERVATIVE, WAVES, _nna_checkpoint, _rnn_checkpoint, periods  # noqa: E402
 
 
 def diff(sumo: dict, roll) -> tuple[float, float]:
@@ -64,25 +67,23 @@ def main() -> None:
         dv, ds = diff(replay(batch, policy=pol), simulate(pol, batch))
         print(f"  libsumo-driven {'idm (policy)':14s}: max |speed diff| {dv:.2e} m/s, max |spacing diff| {ds:.2e} m")
 
-    n, L, steps = 22, 230.0, 6000
-    out = sumo_ring_idm(n, L, steps * 0.1, 0.1, {**AGGRESSIVE, "perturbation": 2.0})
-    v = torch.as_tensor(out["speed"][0]).reshape(1, n)
-    S = torch.as_tensor(out["gap"][0]).reshape(1, n)
-    dv_ = torch.roll(v, 1, dims=1) - v
-    worst_v = worst_s = 0.0
-    for k in range(1, steps + 1):
-        acc, _ = pol.act(torch.stack([v, dv_, S], dim=-1).unsqueeze(-2), None)
-        v_next = kinematic_step(v, dv_, S, v, acc)[0]
-        v, dv_, S = kinematic_step(v, dv_, S, torch.roll(v_next, 1, dims=1), acc)
-        worst_v = max(worst_v, float(np.abs(out["speed"][k] - v[0].numpy()).max()))
-        worst_s = max(worst_s, float(np.abs(out["gap"][k] - S[0].numpy()).max()))
-    print(f"ring {n} vehicles, {L} m, {steps} steps: max |speed diff| {worst_v:.2e} m/s, max |gap diff| {worst_s:.2e} m; "
-          f"speed std over the last 60 s {out['speed'][-600:].std():.2f} m/s; "
-          f"laps {((out['position'][-1] - out['position'][0]) / L).min():.1f}-{((out['position'][-1] - out['position'][0]) / L).max():.1f}")
-    print(f"SUMO ring: {out['vehicle_steps']} vehicle-steps in {out['seconds']:.2f} s "
-          f"({out['vehicle_steps'] / out['seconds']:.0f}/s; simulationStep alone {out['step_seconds']:.2f} s, "
-          f"{out['vehicle_steps'] / out['step_seconds']:.0f}/s)")
-
+    n, L = 22, 230.0
+    for label, params in (("calm (aggressive set)", AGGRESSIVE), ("waves (30, 1.0, 0.5, 1.5, 4, 2)", WAVES)):
+        out = sumo_ring_idm(n, L, 600.0, 0.1, {**params, "perturbation": 2.0})
+        agree = ring_agreement(out, params, L)
+        laps = (out["position"][-1] - out["position"][0]) / L
+        print(f"ring {n} vehicles, {L:g} m, 600 s, {label}: speed std over the last 60 s {agree['speed_std']:.2f} m/s, "
+              f"laps {laps.min():.1f}-{laps.max():.1f}, samples at 0 m/s {int((out['speed'] == 0).sum())}")
+        for name, text in (("package", "package ring (simulate_ring)"),
+                           ("next_edge_leaders", "package ring + SUMO's next-edge leaders")):
+            r = agree[name]
+            first = "never" if r["first_time"] is None else f"from t = {r['first_time']:.1f} s"
+            extra = f"; next-edge leader binding {r['binding']} times" if "binding" in r else ""
+            print(f"  vs {text:40s}: max |position diff| {r['position']:.2e} m, |gap diff| {r['gap']:.2e} m, "
+                  f"|speed diff| {r['speed']:.2e} m/s; above 1e-9 m {first}{extra}")
+        print(f"  SUMO ring: {out['vehicle_steps']} vehicle-steps in {out['seconds']:.2f} s with the reads "
+              f"({out['vehicle_steps'] / out['seconds']:.0f}/s; simulationStep alone {out['step_seconds']:.2f} s, "
+              f"{out['vehicle_steps'] / out['step_seconds']:.0f}/s)")
 
 if __name__ == "__main__":
     main()

@@ -262,3 +262,28 @@ def test_sumo_ring_circulates_and_equals_the_package_kinematics():
     assert speeds.std(axis=0).max() > 0.1  # the perturbation moves the vehicles
     assert np.abs(out["speed"] - speeds).max() < TOL
     assert np.abs(out["gap"] - gaps).max() < TOL
+
+
+WAVES = {"v0": 30.0, "T": 1.0, "a_max": 0.5, "b_comf": 1.5, "beta": 4.0, "s0": 2.0}  # string unstable: stop-and-go
+
+
+def test_sumo_ring_with_waves_parts_from_the_package_only_by_its_next_edge_leaders():
+    # 600 s of stop-and-go on SUMO's two-edge ring. SUMO also brakes for the rearmost vehicle of the
+    # next edge while a vehicle and its leader share an edge (carfollow/sumo/next_edge.py): with that
+    # one rule added the package's IDM is SUMO to rounding; without it the rings part at 118.2 s and
+    # end 1.03 m apart (docs/sumo.md pins these figures).
+    sumo_required()
+    from carfollow.sumo import sumo_ring_idm
+    from carfollow.sumo.next_edge import ring_agreement
+
+    n, L = 22, 230.0
+    out = sumo_ring_idm(n, L, 600.0, 0.1, {**WAVES, "perturbation": 2.0})
+    agree = ring_agreement(out, WAVES, L)
+    assert agree["speed_std"] > 1.0 and out["speed"].min() == 0.0  # waves, with full stops
+    rule, plain = agree["next_edge_leaders"], agree["package"]
+    assert rule["position"] < 1e-9 and rule["gap"] < 1e-9 and rule["speed"] < 1e-9 and rule["first_time"] is None
+    assert rule["binding"] > 1000
+    assert plain["first_time"] == pytest.approx(118.2, abs=0.05)
+    assert 0.9 < plain["position"] < 1.2 and 0.5 < plain["gap"] < 0.9
+    calm = ring_agreement(sumo_ring_idm(n, L, 90.0, 0.1, {**AGGRESSIVE, "perturbation": 2.0}), AGGRESSIVE, L)
+    assert calm["package"]["position"] < 1e-9 and calm["next_edge_leaders"]["binding"] == 0

@@ -6,6 +6,8 @@
 - :mod:`.replay`: the package's replayed-leader set-up in SUMO (what the SUMO tests compare).
 - :mod:`.ring`: SUMO's own IDM on a ring road (:func:`sumo_ring_idm`, the traffic benchmark's
   reference).
+- :mod:`.next_edge`: why that ring parts from the package's when waves form (SUMO also brakes for
+  the next edge's rearmost vehicle), reproduced and measured (:func:`~.next_edge.ring_agreement`).
 
 Everything that runs SUMO imports libsumo only when called, so ``import carfollow.sumo`` works
 without the extra. docs/sumo.md describes the mapping and the measured agreement.
