@@ -273,6 +273,11 @@ class PlatoonReplayConfig:
     """Length of a generated run, s."""
     split: str = "validation"
     """Which platoons to replay: ``calibration``, ``validation`` or ``all``."""
+    real: str = "../shared/data/ngsim_i80"
+    """NGSIM I-80 pairs whose chains (a pair's leader is another's follower) are replayed as real
+    platoons beside the synthetic ones; skipped when the folder is absent (empty: never)."""
+    real_min_seconds: float = 10.0
+    """A chain is replayed over the window all its pairs cover, when at least this long, s."""
 
 
 @dataclass

@@ -1,21 +1,28 @@
-"""Closed-loop throughput: 100 rings of 22 vehicles, 10 minutes at dt = 0.1 s, on one core.
+"""Closed-loop throughput on rings of 22 vehicles, 10 minutes at dt = 0.1 s, on one core; and
+SUMO's own IDM on the same rings, like for like.
 
-    python experiments/bench_traffic.py                 # IDM and a DDPGvRT-shaped actor
-    python experiments/bench_traffic.py --rings 100 --minutes 10 --repeats 3
+    python experiments/bench_traffic.py                 # 1 ring and 100 rings, IDM and DDPGvRT, vs SUMO
+    python experiments/bench_traffic.py --rings 20 --minutes 10 --repeats 3
 
-Targets (issue 14): >= 1 M vehicle-steps/s for the IDM and >= 200 k for the DDPGvRT actor
-(history 10, 30 inputs, the RT variants' hidden width; untrained weights: the speed of a
-forward pass does not depend on them). Side by side with SUMO's own IDM on the same ring
-through libsumo (``carfollow.sumo.sumo_ring_idm``, the optional ``[sumo]`` extra): the ratio of
-vehicle-steps per second is printed when it is installed.
+Targets (issue 14, on the batch of R rings): >= 1 M vehicle-steps/s for the IDM and >= 200 k for
+the DDPGvRT actor (history 10, 30 inputs, the RT variants' hidden width; untrained weights: the
+speed of a forward pass does not depend on them). With the optional ``[sumo]`` extra, SUMO's IDM
+(``carfollow.sumo.sumo_ring_idm``, libsumo) runs one ring, then R rings in one simulation, and the
+ratios compare one ring with one ring and R rings with R rings. SUMO's time is its own
+``simulationStep`` time; the libsumo reads of every vehicle's speed and odometer (2 per vehicle and
+step, needed for its trajectories) are timed apart and printed, not counted. Every rate is given per
+wall-second and per CPU-second of this process (libsumo runs in it; the CPU figure is what one core
+delivers when other jobs share the machine).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -47,9 +54,26 @@ def time_ring(policy, rings: int, vehicles: int, length: float, steps: int, dtyp
     return wall, cpu, rings * vehicles * (steps - 1)
 
 
+def time_sumo(rings: int, vehicles: int, length: float, minutes: float, repeats: int) -> dict:
+    """SUMO's IDM on ``rings`` rings in one simulation: the best of ``repeats`` runs, per field."""
+    from carfollow.sumo import sumo_ring_idm
+
+    best: dict = {}
+    for _ in range(repeats):
+        out = sumo_ring_idm(vehicles, length, minutes * 60.0, 0.1, IDM_PARAMS, rings=rings)
+        for k in ("step_seconds", "step_cpu_seconds", "read_seconds", "read_cpu_seconds", "seconds"):
+            best[k] = min(best.get(k, float("inf")), out[k])
+        best["vehicle_steps"] = out["vehicle_steps"]
+    return best
+
+
+def rate(n: float, seconds: float) -> str:
+    return f"{n / seconds / 1e6:6.3f} M/s"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rings", type=int, default=100)
+    ap.add_argument("--rings", type=int, default=100, help="R: rings in the batch (and in SUMO's R-ring run)")
     ap.add_argument("--vehicles", type=int, default=22)
     ap.add_argument("--length", type=float, default=230.0)
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -59,32 +83,44 @@ def main() -> None:
     prepare_process(1)
     dtype = getattr(torch, args.dtype)
     steps = int(round(args.minutes * 600)) + 1
-    print(f"ring: {args.vehicles} vehicles on {args.length:g} m, {args.minutes:g} min at dt = 0.1 s, {args.rings} rings "
-          f"batched, {args.dtype}, 1 thread (best of {args.repeats})")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {os.cpu_count()} CPUs, load average "
+          f"{load:.1f} at start; torch {torch.__version__}, 1 thread, {args.dtype}, best of {args.repeats}")
+    print(f"ring: {args.vehicles} vehicles on {args.length:g} m, {args.minutes:g} min at dt = 0.1 s; 1 ring, and "
+          f"{args.rings} rings batched")
     idm = IDMPolicy(torch.tensor([[IDM_PARAMS[k] for k in PARAM_NAMES]]))
     actor = BatchedMLP(1, 30, 100, 1, generators([0])).requires_grad_(False)
     policies = {"idm": idm, "ddpg_vrt": DDPGPolicy(actor, history=10, max_acc=3.0)}
-    print("  (wall: elapsed time; cpu: this single-threaded process's CPU time, what one core delivers when other "
-          "jobs share the machine)")
-    rates = {}
-    for name, policy in policies.items():
-        wall, cpu, vsteps = time_ring(policy, args.rings, args.vehicles, args.length, steps, dtype, args.repeats)
-        rates[name] = vsteps / wall
-        verdict = lambda r, n=name: "meets" if r >= TARGETS[n] else "MISSES"  # noqa: E731
-        print(f"  {name:9s} {vsteps:>11,d} vehicle-steps: wall {wall:6.2f} s = {vsteps / wall / 1e6:6.2f} M/s "
-              f"({verdict(vsteps / wall)}), cpu {cpu:6.2f} s = {vsteps / cpu / 1e6:6.2f} M/s ({verdict(vsteps / cpu)}); "
-              f"target {TARGETS[name] / 1e6:g} M/s")
+    ours: dict = {}
+    for rings in sorted({1, args.rings}):
+        for name, policy in policies.items():
+            wall, cpu, vsteps = time_ring(policy, rings, args.vehicles, args.length, steps, dtype, args.repeats)
+            ours[name, rings] = (wall, cpu, vsteps)
+            target = ""
+            if rings == args.rings:
+                verdict = lambda r, n=name: "meets" if r >= TARGETS[n] else "MISSES"  # noqa: E731
+                target = (f"; target {TARGETS[name] / 1e6:g} M/s: wall {verdict(vsteps / wall)}, "
+                          f"cpu {verdict(vsteps / cpu)}")
+            print(f"  ours {name:9s} {rings:4d} ring(s) {vsteps:>11,d} vehicle-steps: wall {wall:7.2f} s = "
+                  f"{rate(vsteps, wall)}, cpu {cpu:7.2f} s = {rate(vsteps, cpu)}{target}")
     try:
-        from carfollow.sumo import sumo_ring_idm
+        import carfollow.sumo.session as session
+
+        session.require_libsumo()
     except ImportError:
-        print("SUMO not installed: `make setup-sumo` (then this prints the ratio to SUMO's own IDM on the same ring)")
+        print("SUMO not installed: `make setup-sumo` (then this prints the ratios to SUMO's own IDM on the same rings)")
         return
-    sumo = sumo_ring_idm(args.vehicles, args.length, args.minutes * 60.0, 0.1, IDM_PARAMS)
-    sumo_rate = sumo["vehicle_steps"] / sumo["seconds"]
-    print(f"  sumo IDM  {sumo['vehicle_steps']:>11,d} vehicle-steps in {sumo['seconds']:6.2f} s = {sumo_rate / 1e6:6.2f} M/s "
-          f"(one ring, libsumo)")
-    for name, rate in rates.items():
-        print(f"  ratio {name} / SUMO IDM: {rate / sumo_rate:.1f}x")
+    for rings in sorted({1, args.rings}):
+        s = time_sumo(rings, args.vehicles, args.length, args.minutes, args.repeats)
+        n = s["vehicle_steps"]
+        print(f"  SUMO IDM  {rings:4d} ring(s) {n:>11,d} vehicle-steps: simulationStep wall {s['step_seconds']:7.2f} s = "
+              f"{rate(n, s['step_seconds'])}, cpu {s['step_cpu_seconds']:7.2f} s = {rate(n, s['step_cpu_seconds'])}; "
+              f"reads (not counted) wall {s['read_seconds']:.2f} s, cpu {s['read_cpu_seconds']:.2f} s")
+        for name in policies:
+            wall, cpu, vsteps = ours[name, rings]
+            print(f"  ratio {name:9s} / SUMO IDM, {rings} ring(s) vs {rings}: per wall-second "
+                  f"{(vsteps / wall) / (n / s['step_seconds']):6.2f}x, per CPU-second "
+                  f"{(vsteps / cpu) / (n / s['step_cpu_seconds']):6.2f}x")
 
 
 if __name__ == "__main__":

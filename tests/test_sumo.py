@@ -242,7 +242,8 @@ def test_sumo_ring_circulates_and_equals_the_package_kinematics():
     out = sumo_ring_idm(n, L, 90.0, 0.1, {**AGGRESSIVE, "perturbation": 2.0, "length": length})
     steps = 900
     assert out["vehicle_steps"] == n * steps and out["speed"].shape == (steps + 1, n)
-    assert out["seconds"] > 0 and out["step_seconds"] <= out["seconds"]
+    assert out["seconds"] > 0 and out["step_seconds"] + out["read_seconds"] <= out["seconds"]
+    assert 0 < out["step_cpu_seconds"] and 0 < out["read_cpu_seconds"]
     laps = (out["position"][-1] - out["position"][0]) / L
     assert laps.min() > 1.0  # every vehicle went round at least once
     np.testing.assert_allclose(out["gap"].sum(axis=1), L - n * length, atol=1e-9)  # the ring is closed
@@ -287,3 +288,18 @@ def test_sumo_ring_with_waves_parts_from_the_package_only_by_its_next_edge_leade
     assert 0.9 < plain["position"] < 1.2 and 0.5 < plain["gap"] < 0.9
     calm = ring_agreement(sumo_ring_idm(n, L, 90.0, 0.1, {**AGGRESSIVE, "perturbation": 2.0}), AGGRESSIVE, L)
     assert calm["package"]["position"] < 1e-9 and calm["next_edge_leaders"]["binding"] == 0
+
+
+def test_sumo_runs_several_identical_rings_in_one_simulation():
+    # bench_traffic's R rings against R rings: each ring of the batch is the single ring
+    sumo_required()
+    from carfollow.sumo import sumo_ring_idm
+
+    one = sumo_ring_idm(22, 230.0, 20.0, 0.1, {**WAVES, "perturbation": 2.0})
+    three = sumo_ring_idm(22, 230.0, 20.0, 0.1, {**WAVES, "perturbation": 2.0}, rings=3)
+    assert three["speed"].shape == (201, 3, 22) and three["vehicle_steps"] == 3 * 22 * 200
+    for r in range(3):
+        np.testing.assert_allclose(three["gap"][:, r], one["gap"], atol=1e-9)
+        np.testing.assert_allclose(three["speed"][:, r], one["speed"], atol=1e-12)
+    with pytest.raises(ValueError, match="rings"):
+        sumo_ring_idm(22, 230.0, 20.0, 0.1, WAVES, rings=0)

@@ -1,6 +1,7 @@
 """Traffic measures: IDM's linear string-stability condition, ring waves, the mix, platoon replay."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -163,6 +164,64 @@ def test_wave_speed_of_a_known_travelling_wave():
     assert wave_speed(speed, L, dt) == pytest.approx(5.0 - (L / N) / tau, abs=0.05)
 
 
+def write_i80_fixture(folder):
+    """A small NGSIM I-80 extract (feet, as the real one): in one file, vehicle 2 follows 1 and 3
+    follows 2 with overlapping times (one chain of two followers), 5 follows 4 (no chain), and in a
+    second file 7 follows 6 while 8 follows 7 only after 7's pair has ended (no overlap, no chain)."""
+    import pandas as pd
+
+    ft = 0.3048
+    folder.mkdir(parents=True)
+    rows = []
+    for src, fol, lead, t0, t1, v in (("a", 2, 1, 10.0, 40.0, 8.0), ("a", 3, 2, 15.0, 50.0, 8.0),
+                                       ("a", 5, 4, 10.0, 30.0, 6.0), ("b", 7, 6, 0.0, 20.0, 5.0),
+                                       ("b", 8, 7, 25.0, 45.0, 5.0)):
+        t = np.round(np.arange(t0, t1 + 1e-9, 0.1), 1)
+        speed = np.full(len(t), v / ft) + 0.1 * np.sin(t)  # the same car's speed in both of its pairs
+        name = f"{src}_f{fol}_l{lead}.csv"
+        pd.DataFrame({"t": t, "v_follower": speed, "v_leader": speed, "spacing": np.full(len(t), 15.0 / ft)}).to_csv(
+            folder / name, index=False)
+        rows.append({"src": src, "follower": fol, "leader": lead, "split": "train", "path": name, "units": "ft",
+                     "t_start": t0, "t_end": t1})
+    pd.DataFrame(rows).to_csv(folder / "manifest.csv", index=False)
+    return folder
+
+
+def test_i80_chains_are_found_cut_to_their_common_window_and_replayed(tmp_path):
+    from carfollow.traffic.ngsim_chains import find_chains, replay_chains
+
+    chains = find_chains(write_i80_fixture(tmp_path / "i80"))
+    assert len(chains) == 1
+    (chain,) = chains
+    assert [p.period for p in chain] == ["a:2-1", "a:3-2"] and [p.platoon_position for p in chain] == [1, 2]
+    assert all(p.t0 == 15.0 and len(p) == 251 for p in chain)  # 15-40 s: both pairs cover it
+    np.testing.assert_allclose(chain[1].v_leader, chain[0].v_follower)  # vehicle 2 in both pairs
+    assert find_chains(tmp_path / "i80", min_seconds=30.0) == []  # the window is 25 s
+    res = replay_chains({"d1": IDMPolicy(torch.tensor([STABLE], dtype=torch.float64))}, chains)
+    assert res["mode"].startswith("each driver") and res["chains"] == 1 and res["followers"] == [2]
+    first, second = res["by_position"][1], res["by_position"][2]
+    for k, v in first["closed"].items():  # position 1 follows the replayed first car either way
+        assert v == pytest.approx(first["open"][k], rel=1e-9, abs=1e-12), k
+    assert second["closed"]["spacing_rmse"] > 0 and second["chains"] == 1
+    with pytest.raises(FileNotFoundError, match="manifest"):
+        find_chains(tmp_path / "nowhere")
+
+
+I80 = Path(__file__).resolve().parents[2] / "shared" / "data" / "ngsim_i80"
+
+
+@pytest.mark.skipif(not (I80 / "manifest.csv").exists(), reason="NGSIM I-80 data not present (../shared/data)")
+def test_real_i80_pairs_form_five_chains():
+    from carfollow.traffic.ngsim_chains import find_chains
+
+    chains = find_chains(I80)
+    assert [len(c) for c in chains] == [3, 2, 2, 2, 2]
+    assert all(len({p.t0 for p in c}) == 1 and len(c[0]) * 0.1 > 50 for c in chains)
+    for c in chains:
+        for ahead, p in zip(c, c[1:]):
+            assert np.abs(p.v_leader - ahead.v_follower).max() < 1e-9  # the same NGSIM vehicle
+
+
 def test_traffic_job_writes_the_report_section(tmp_path):
     # Two IDM "drivers" (one per style) and a results.json as a reproduce run leaves them; the
     # job runs every stage small and writes TRAFFIC.md with its figures beside it.
@@ -192,11 +251,15 @@ def test_traffic_job_writes_the_report_section(tmp_path):
             "string_stability.speeds=[8.0]", "string_stability.duration=60", "string_stability.warmup=10",
             "string_stability.band=[20.0,40.0]", "string_stability.band_points=2", "string_stability.settle=30", "ring.duration=120", "ring.transient=60",
             "mix.shares=[0.0,1.0]", "mix.densities=[60.0,95.65]", "mix.draws=1",
-            f"platoon.path={tmp_path / 'platoons'}", "platoon.runs=2", "platoon.seconds=30", "platoon.split=all"])
+            f"platoon.path={tmp_path / 'platoons'}", "platoon.runs=2", "platoon.seconds=30", "platoon.split=all",
+            f"platoon.real={write_i80_fixture(tmp_path / 'i80')}"])
     res = run(cfg, report)
     text = (report / "TRAFFIC.md").read_text()
-    for heading in ("## String stability", "## Stop-and-go waves on the ring", "## Traffic mix", "## Platoon replay"):
+    for heading in ("## String stability", "## Stop-and-go waves on the ring", "## Traffic mix", "## Platoon replay",
+                    "## Real platoons: NGSIM I-80 chains"):
         assert heading in text
+    assert res["real_platoons"]["chains"] == 1 and set(res["real_platoons"]["models"]) == {"idm"}
+    assert "Sugiyama et al. (2008) observed" in text
     assert (report / "figures" / "traffic_ring_idm.png").stat().st_size > 1000
     assert (report / "figures" / "traffic_fundamental.png").stat().st_size > 1000
     per = res["models"]["idm"]["string_stability"]

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..ledger import write_atomic
+from ..traffic.ring import SUGIYAMA_WAVE_KMH
 
 
 def _f(x, digits: int = 2) -> str:
@@ -45,13 +46,15 @@ def string_table(models: dict) -> list[str]:
 
 def ring_table(models: dict) -> list[str]:
     lines = ["| model | rings with waves | formed at (s, median) | amplitude (m/s, median) | wave speed (km/h, median) "
-             "| mean speed (m/s) | min speed (m/s) | rings with collisions |", "|---|---|---|---|---|---|---|---|"]
+             "| observed (Sugiyama 2008, km/h) | mean speed (m/s) | min speed (m/s) | rings with collisions |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m, e in models.items():
         rows = list((e.get("ring") or {}).values())
         if not rows:
             continue
         lines.append(f"| {m} | {sum(r['formed'] for r in rows)}/{len(rows)} | {_f(_median([r['formed_at'] for r in rows]), 0)} "
                      f"| {_f(_median([r['amplitude'] for r in rows]))} | {_f(_median([r['wave_speed_kmh'] for r in rows]), 1)} "
+                     f"| {SUGIYAMA_WAVE_KMH:.0f} "
                      f"| {_f(_median([r['mean_speed'] for r in rows]))} | {_f(min(r['min_speed'] for r in rows))} "
                      f"| {sum(r['collisions'] > 0 for r in rows)}/{len(rows)} |")
     return lines
@@ -86,6 +89,18 @@ def platoon_table(platoon: dict) -> list[str]:
     return lines
 
 
+def real_platoon_table(real: dict) -> list[str]:
+    lines = ["| model | position | chains | spacing RMSE closed loop (m) | open loop (m) | spacing RMSPE closed | open "
+             "| speed RMSPE closed | open | collisions closed / open |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, r in real["models"].items():
+        for k, row in r["by_position"].items():
+            c, o = row["closed"], row["open"]
+            lines.append(f"| {m} | {k} | {row['chains']} | {_f(c['spacing_rmse'])} | {_f(o['spacing_rmse'])} "
+                         f"| {_f(c['spacing_rmspe'], 3)} | {_f(o['spacing_rmspe'], 3)} | {_f(c['speed_rmspe'], 3)} "
+                         f"| {_f(o['speed_rmspe'], 3)} | {c['collisions']} / {o['collisions']} |")
+    return lines
+
+
 def write_traffic_report(res: dict, out: Path) -> Path:
     cfg = res["config"]
     ss, rc, mc = cfg["string_stability"], cfg["ring"], cfg["mix"]
@@ -109,7 +124,9 @@ def write_traffic_report(res: dict, out: Path) -> Path:
               f"{rc['vehicles']} vehicles of one driver's model ({rc['vehicle_length']:g} m long) on a {rc['length']:g} m "
               f"circuit (Sugiyama et al. 2008), started uniform at the median equilibrium speed with vehicle 0 "
               f"{rc['kick']:g} m ahead of its slot; {rc['duration']:g} s, measures after {rc['transient']:g} s. Waves: "
-              f"speed standard deviation above {rc['threshold']:g} m/s. One ring per driver.", ""]
+              f"speed standard deviation above {rc['threshold']:g} m/s. One ring per driver. Sugiyama et al. (2008) observed "
+              f"their jam travelling upstream at about {SUGIYAMA_WAVE_KMH:.0f} km/h; the models' wave speeds are beside "
+              "it (a wave speed is the ground speed of the stop-and-go pattern, negative: upstream).", ""]
     lines += ring_table(models)
     lines += [""]
     for m in models:
@@ -134,6 +151,23 @@ def write_traffic_report(res: dict, out: Path) -> Path:
                   "pooled RMSPE (Eq. 5/6).", ""]
         lines += platoon_table(pl)
         lines += [""]
+    real = res.get("real_platoons")
+    if real:
+        lines += ["## Real platoons: NGSIM I-80 chains", ""]
+        if real.get("skipped"):
+            lines += [f"Skipped: {real['skipped']}.", ""]
+        else:
+            first = next(iter(real["models"].values()), {})
+            lines += [f"The I-80 pairs of `{real['path']}` that chain (a pair's leader is another pair's follower, same "
+                      f"NGSIM file, overlapping times): {real['chains']} chains, with "
+                      f"{', '.join(str(k) for k in real['followers'])} followers behind their first car, over "
+                      f"{', '.join(f'{s:g}' for s in real['seconds'])} s (the window all pairs of a chain cover). The "
+                      "observed first car is replayed; every follower is simulated behind the simulated car ahead "
+                      "(closed loop) and compared with the observed follower at its position (1 = right behind the "
+                      f"first car); open loop = behind its observed leader. Drivers: {first.get('mode', '-')} "
+                      "(median over the model's drivers).", ""]
+            lines += real_platoon_table(real)
+            lines += [""]
     path = out / "TRAFFIC.md"
     write_atomic(path, "\n".join(lines) + "\n")
     return path

@@ -51,27 +51,35 @@ def road_edge(i: int) -> str:
     return f"road{i}"
 
 
-#: The two edges of :func:`ring_road`, in driving order.
+#: The two edges of :func:`ring_road`'s first ring, in driving order.
 RING_EDGES = ("ring0", "ring1")
 
 
-def ring_road(folder: str | Path, length_m: float) -> Path:
-    """A one-lane circle of circumference ``length_m``: edges ``ring0`` then ``ring1``, half each."""
-    if not length_m > 0:
-        raise ValueError(f"ring length must be positive, got {length_m}")
+def ring_edges(r: int) -> tuple[str, str]:
+    """The two edges of ring ``r`` of :func:`ring_road`, in driving order (ring 0: :data:`RING_EDGES`)."""
+    return RING_EDGES if r == 0 else (f"{RING_EDGES[0]}_{r}", f"{RING_EDGES[1]}_{r}")
+
+
+def ring_road(folder: str | Path, length_m: float, rings: int = 1) -> Path:
+    """``rings`` separate one-lane circles of circumference ``length_m`` side by side: ring r has the
+    edges :func:`ring_edges` ``(r)``, half the circle each."""
+    if not length_m > 0 or rings < 1:
+        raise ValueError(f"ring length must be positive and rings >= 1, got {length_m} m, {rings}")
     radius = length_m / (2 * math.pi)
 
-    def arc(a0: float, a1: float, n: int = 32) -> str:
-        pts = ((radius * math.sin(a0 + (a1 - a0) * k / n), radius - radius * math.cos(a0 + (a1 - a0) * k / n))
+    def arc(x0: float, a0: float, a1: float, n: int = 32) -> str:
+        pts = ((x0 + radius * math.sin(a0 + (a1 - a0) * k / n), radius - radius * math.cos(a0 + (a1 - a0) * k / n))
                for k in range(n + 1))
         return " ".join(f"{x:.6f},{y:.6f}" for x, y in pts)
 
     half = length_m / 2
-    nodes = f'<nodes><node id="n0" x="0" y="0"/><node id="n1" x="0" y="{2 * radius:.6f}"/></nodes>'
-    edges = ("<edges>"
-             f'<edge id="{RING_EDGES[0]}" from="n0" to="n1" numLanes="1" speed="{LANE_SPEED!r}" '
-             f'length="{half!r}" shape="{arc(0, math.pi)}"/>'
-             f'<edge id="{RING_EDGES[1]}" from="n1" to="n0" numLanes="1" speed="{LANE_SPEED!r}" '
-             f'length="{half!r}" shape="{arc(math.pi, 2 * math.pi)}"/>'
-             "</edges>")
-    return _netconvert(Path(folder), "ring", nodes, edges)
+    nodes, edges = [], []
+    for r in range(rings):
+        x0 = r * (2 * radius + 20.0)
+        a, b = ring_edges(r)
+        nodes.append(f'<node id="n0_{r}" x="{x0:.6f}" y="0"/><node id="n1_{r}" x="{x0:.6f}" y="{2 * radius:.6f}"/>')
+        edges.append(f'<edge id="{a}" from="n0_{r}" to="n1_{r}" numLanes="1" speed="{LANE_SPEED!r}" '
+                     f'length="{half!r}" shape="{arc(x0, 0, math.pi)}"/>'
+                     f'<edge id="{b}" from="n1_{r}" to="n0_{r}" numLanes="1" speed="{LANE_SPEED!r}" '
+                     f'length="{half!r}" shape="{arc(x0, math.pi, 2 * math.pi)}"/>')
+    return _netconvert(Path(folder), "ring", f"<nodes>{''.join(nodes)}</nodes>", f"<edges>{''.join(edges)}</edges>")

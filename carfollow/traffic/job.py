@@ -6,7 +6,8 @@ Stages (each a batched closed-loop rollout per model, with progress bars):
 1. string stability of every driver's model at each equilibrium speed (:mod:`.stability`);
 2. the Sugiyama ring: one ring per driver's model, 22 vehicles of that model (:mod:`.ring`);
 3. the traffic mix: rings of the ``mix.model`` drivers, per aggressive share and density (:mod:`.mix`);
-4. platoon replay against observation (:mod:`.replay`), on synthetic platoons of the same drivers;
+4. platoon replay against observation (:mod:`.replay`), on synthetic platoons of the same drivers,
+   and on the real platoons of the NGSIM I-80 pairs that chain (:mod:`.ngsim_chains`), when present;
 5. ``traffic.json``, ``TRAFFIC.md`` and ``figures/traffic_*.png`` in the report folder.
 """
 
@@ -26,6 +27,7 @@ from ..models.checkpoint import load_checkpoint, load_policy
 from ..runtime import prepare_process
 from ..sim.chain import Drivers, ring_start, simulate_ring
 from .mix import fundamental_figure, mix_experiment, summarize_mix
+from .ngsim_chains import find_chains, replay_chains
 from .replay import replay_platoons
 from .ring import ring_measures, time_space_figure
 from .stability import string_stability_many
@@ -138,6 +140,9 @@ def run(cfg: DictConfig, out: str | Path) -> dict:
         t0 = time.perf_counter()
         res["platoon"] = platoon_stage(cfg, policies)
         timings["platoon"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res["real_platoons"] = real_platoon_stage(cfg, policies)
+        timings["real_platoons"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all
     res["timings"] = timings
     write_atomic(out / "traffic.json", json.dumps(res, indent=2, default=_json_default))
@@ -172,6 +177,27 @@ def platoon_stage(cfg: DictConfig, policies: dict[str, dict]) -> dict:
             log.warning("platoon replay of %s skipped: no platoon whose drivers all have a model", m)
             continue
         out["models"][m] = replay_platoons(pols, usable, progress=cfg.progress)
+    return out
+
+
+def real_platoon_stage(cfg: DictConfig, policies: dict[str, dict]) -> dict:
+    """The NGSIM I-80 chains (:mod:`.ngsim_chains`) replayed closed loop by every model; a
+    ``skipped`` reason instead when the data is absent or holds no chain."""
+    pc = cfg.platoon
+    if not str(pc.real or "").strip():
+        return {"skipped": "platoon.real is empty"}
+    path = Path(pc.real)
+    if not (path / "manifest.csv").exists():
+        log.info("real platoons skipped: no NGSIM I-80 data at %s", path)
+        return {"path": str(path), "skipped": f"no NGSIM I-80 data at {path}"}
+    chains = find_chains(path, pc.real_min_seconds)
+    if not chains:
+        return {"path": str(path), "skipped": "no pairs chain"}
+    out = {"path": str(path), "chains": len(chains), "followers": [len(c) for c in chains],
+           "seconds": [round(len(c[0]) * DT, 1) for c in chains], "periods": [[p.period for p in c] for c in chains],
+           "models": {}}
+    for m, pols in policies.items():
+        out["models"][m] = replay_chains(pols, chains)
     return out
 
 

@@ -24,6 +24,10 @@ import torch
 
 from ..sim.chain import ChainRollout
 
+#: Sugiyama et al. (2008, New J. Phys. 10 033001): the jam on their 230 m circuit travelled
+#: upstream at about 20 km/h; the report puts it beside the models' wave speed.
+SUGIYAMA_WAVE_KMH = -20.0
+
 
 def ring_measures(roll: ChainRollout, transient: float, threshold: float = 0.5, max_lag: float = 20.0) -> list[dict]:
     """One dict per ring of the rollout (see the module docstring)."""
@@ -78,26 +82,34 @@ def wave_speed(speed: np.ndarray, length: float, dt: float, max_lag: float = 20.
     return float(speed.mean() - (length / N) / tau)
 
 
-def time_space_figure(roll: ChainRollout, ring: int, path, title: str = "", every: int = 5, vmax: float | None = None):
-    """Time-space diagram of one ring: every vehicle's position (mod L) against time, speed as colour."""
+def time_space_figure(roll: ChainRollout, ring: int, path, title: str = "", every: int = 2, vmax: float | None = None):
+    """Time-space diagram of one ring: every vehicle's trajectory (position mod L against time) as a
+    line coloured by its speed, broken where it wraps round the ring."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
 
     L = float(roll.ring_length[ring])
-    x = torch.remainder(roll.positions()[ring], L)[:, ::every].numpy()
+    x = torch.remainder(roll.positions()[ring], L)[:, ::every].double().numpy()  # (N, T')
     v = roll.speed[ring, :, ::every].double().numpy()
     t = np.arange(roll.speed.shape[-1])[::every] * roll.dt
+    start = np.stack([np.broadcast_to(t[:-1], x[:, :-1].shape), x[:, :-1]], axis=-1)
+    end = np.stack([np.broadcast_to(t[1:], x[:, 1:].shape), x[:, 1:]], axis=-1)
+    keep = np.abs(x[:, 1:] - x[:, :-1]) < 0.5 * L  # a jump of about L is the wrap, not motion
+    segments = np.stack([start, end], axis=-2)[keep]  # (S, 2, 2)
+    colours = (0.5 * (v[:, 1:] + v[:, :-1]))[keep]
     fig, ax = plt.subplots(figsize=(8, 4))
-    sc = ax.scatter(np.broadcast_to(t, x.shape).ravel(), x.ravel(), c=v.ravel(), s=0.6, cmap="RdYlGn",
-                    vmin=0.0, vmax=vmax if vmax is not None else max(1.0, float(v.max())), linewidths=0)
+    lines = LineCollection(segments, array=colours, cmap="RdYlGn", linewidths=0.9,
+                           norm=plt.Normalize(0.0, vmax if vmax is not None else max(1.0, float(v.max()))))
+    ax.add_collection(lines)
     ax.set_xlabel("time (s)")
     ax.set_ylabel(f"position on the ring (m, L = {L:.0f})")
     ax.set_xlim(0, t[-1])
     ax.set_ylim(0, L)
     ax.set_title(title)
-    fig.colorbar(sc, ax=ax, label="speed (m/s)")
+    fig.colorbar(lines, ax=ax, label="speed (m/s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
