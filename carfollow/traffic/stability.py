@@ -35,7 +35,7 @@ from ..sim.chain import Drivers, equilibrium_gap, simulate_platoon
 from ..sim.simulator import Policy
 
 #: Periods whose run lengths differ by at most this factor share one rollout (the sweep's cost).
-GROUP_RATIO = 1.6
+GROUP_RATIO = 2.6
 #: Points per decade of the dense grid on which the linearised transfer function is evaluated.
 LINEAR_POINTS_PER_DECADE = 200
 
