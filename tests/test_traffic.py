@@ -120,9 +120,20 @@ def test_reaction_time_and_recurrent_policies_get_a_sweep():
     rnn = RNNPolicy(RNNNet(1, 8, generators([5])).requires_grad_(False), 3.0)
     rt_res, rnn_res = (r[0] for r in string_stability_many([rt, rnn], cfg))
     for r in (rt_res, rnn_res):
-        assert len(r["sweep"]["gains"]) == 3 and r["verdict"] in ("stable", "unstable")
+        assert len(r["sweep"]["gains"]) == 3 and r["verdict"] in ("stable", "unstable", "unresponsive")
     assert np.array(rt_res["linear"]["jacobian"]).shape == (10, 3)  # a lag per step of the 1 s window
     assert rnn_res["linear"] is None  # recurrent memory: no finite window to linearise
+
+
+def test_a_follower_that_ignores_its_leader_is_unresponsive_not_stable():
+    from carfollow.models.zero import ZeroPolicy
+
+    # its equilibrium gap is the grid's 0.5 m: perturbations small enough not to close it
+    cfg = StringStabilityConfig(speeds=[10.0], band=[20.0, 60.0], band_points=2, settle=30.0, cycles=1,
+                                warmup=10.0, duration=30.0, n_vehicles=2, pulse_decel=0.005)
+    (r,) = string_stability_many([ZeroPolicy()], cfg)[0]
+    assert r["sweep"]["peak_gain"] == 0.0 and r["collisions"] == 0
+    assert r["verdict"] == "unresponsive"
 
 
 def test_band_periods_are_log_spaced_whole_steps():

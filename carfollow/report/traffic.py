@@ -34,10 +34,12 @@ def string_table(models: dict) -> list[str]:
         for k in range(n_speeds):
             rows = [per[d][k] for d in per]
             unstable = sum(r["verdict"] == "unstable" for r in rows)
+            idle = sum(r["verdict"] == "unresponsive" for r in rows)
             peaks = [r["sweep"]["peak_gain"] for r in rows]
             worst = max(rows, key=lambda r: r["sweep"]["peak_gain"] if math.isfinite(r["sweep"]["peak_gain"]) else math.inf)
             linear = [r["linear"]["peak_gain"] for r in rows if r.get("linear")]
-            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)} | {_f(_median(peaks), 5)} | "
+            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)}{f' ({idle} unresponsive)' if idle else ''} "
+                         f"| {_f(_median(peaks), 5)} | "
                          f"{_f(worst['sweep']['peak_gain'], 5)} at {worst['sweep']['peak_period']:g} | "
                          f"{_f(_median(linear), 5) if linear else '-'} | {_f(_median([r['pulse']['growth'] for r in rows]), 3)} "
                          f"| {sum(r['collisions'] for r in rows)} |")
@@ -114,7 +116,8 @@ def write_traffic_report(res: dict, out: Path) -> Path:
              f"leader oscillates by {ss['sine_amplitude']:g} m/s with each of {ss['band_points']} log-spaced periods "
              f"from {ss['band'][0]:g} to {ss['band'][1]:g} s; after {ss['settle']:g} s more, the gain is the follower's "
              "speed amplitude over the leader's at that frequency (the car-to-car transfer function). Unstable when the "
-             f"peak gain over the band exceeds 1 + {ss['tolerance']:g} or a vehicle collides. Linearised peak: the exact "
+             f"peak gain over the band exceeds 1 + {ss['tolerance']:g} or a vehicle collides (unresponsive: no collision, "
+             "peak gain below 0.01, the follower ignores its leader). Linearised peak: the exact "
              "transfer function of the model's linearised update on a dense grid (the check; '-' for recurrent models). "
              f"Pulse: {ss['n_vehicles']} followers, the leader brakes at {ss['pulse_decel']:g} m/s^2 for "
              f"{ss['pulse_seconds']:g} s and back; growth = geometric mean of the L2-norm ratio per vehicle (reported, "

@@ -8,8 +8,9 @@ transient has decayed (``settle``) the follower's speed deviation from an unpert
 projected on the leader's frequency over whole periods. The **gain** ``|G(P)|`` is the ratio of
 that Fourier coefficient to the leader's: the amplitude ratio from one car to the next in a
 homogeneous platoon, the transfer function of the (linearised) model. **Unstable** when the peak
-gain over the band exceeds ``1 + tolerance`` or a vehicle collides; the peak and its period are
-reported. Periods of one rollout share a length, so they are grouped by length and each group is
+gain over the band exceeds ``1 + tolerance`` or a vehicle collides (**unresponsive** when, without a
+collision, the peak stays below :data:`UNRESPONSIVE_GAIN`: the follower ignores its leader); the
+peak and its period are reported. Periods of one rollout share a length, so they are grouped by length and each group is
 one batched rollout of every model, speed and period.
 
 For every policy without recurrent memory, :func:`linear_transfer` also gives the exact transfer
@@ -36,6 +37,8 @@ from ..sim.simulator import Policy
 
 #: Periods whose run lengths differ by at most this factor share one rollout (the sweep's cost).
 GROUP_RATIO = 2.6
+#: Below this peak gain a collision-free model is ``unresponsive`` rather than stable.
+UNRESPONSIVE_GAIN = 0.01
 #: Points per decade of the dense grid on which the linearised transfer function is evaluated.
 LINEAR_POINTS_PER_DECADE = 200
 
@@ -110,7 +113,9 @@ def string_stability_many(policies: Sequence[Policy], cfg: StringStabilityConfig
                    "linear": lin, "pulse": pulse[m][k],
                    "collisions": int(sweep_collisions[m, k]) + pulse[m][k]["collisions"]}
             unstable = res["collisions"] > 0 or not (peak <= 1.0 + cfg.tolerance)  # NaN (a diverged run) is unstable
-            res["verdict"] = "unstable" if unstable else "stable"
+            # a follower whose speed does not follow the leader's at any period (saturated, stopped)
+            # damps everything without being a car follower
+            res["verdict"] = "unstable" if unstable else ("unresponsive" if peak < UNRESPONSIVE_GAIN else "stable")
             per_speed.append(res)
         out.append(per_speed)
     return out
