@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..ledger import write_atomic
+from ..traffic.ring import SUGIYAMA_WAVE_KMH
 
 
 def _f(x, digits: int = 2) -> str:
@@ -22,8 +23,9 @@ def _median(xs) -> float:
 
 
 def string_table(models: dict) -> list[str]:
-    lines = ["| model | v_e (m/s) | unstable drivers | median growth, pulse L2 | median growth, sine (worst period) | collisions |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| model | v_e (m/s) | unstable drivers | peak gain, median | worst driver: peak gain at period (s) "
+             "| linearised peak, median | pulse L2 growth, median | collisions |",
+             "|---|---|---|---|---|---|---|---|"]
     for m, e in models.items():
         per = e.get("string_stability") or {}
         if not per:
@@ -32,22 +34,29 @@ def string_table(models: dict) -> list[str]:
         for k in range(n_speeds):
             rows = [per[d][k] for d in per]
             unstable = sum(r["verdict"] == "unstable" for r in rows)
-            pulse = _median([r["perturbations"]["pulse"]["growth"] for r in rows])
-            sines = [max(v["growth"] for name, v in r["perturbations"].items() if name != "pulse") for r in rows]
-            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)} | {_f(pulse, 3)} | "
-                         f"{_f(_median(sines), 3)} | {sum(r['collisions'] for r in rows)} |")
+            idle = sum(r["verdict"] == "unresponsive" for r in rows)
+            peaks = [r["sweep"]["peak_gain"] for r in rows]
+            worst = max(rows, key=lambda r: r["sweep"]["peak_gain"] if math.isfinite(r["sweep"]["peak_gain"]) else math.inf)
+            linear = [r["linear"]["peak_gain"] for r in rows if r.get("linear")]
+            lines.append(f"| {m} | {rows[0]['speed']:g} | {unstable}/{len(rows)}{f' ({idle} unresponsive)' if idle else ''} "
+                         f"| {_f(_median(peaks), 5)} | "
+                         f"{_f(worst['sweep']['peak_gain'], 5)} at {worst['sweep']['peak_period']:g} | "
+                         f"{_f(_median(linear), 5) if linear else '-'} | {_f(_median([r['pulse']['growth'] for r in rows]), 3)} "
+                         f"| {sum(r['collisions'] for r in rows)} |")
     return lines
 
 
 def ring_table(models: dict) -> list[str]:
     lines = ["| model | rings with waves | formed at (s, median) | amplitude (m/s, median) | wave speed (km/h, median) "
-             "| mean speed (m/s) | min speed (m/s) | rings with collisions |", "|---|---|---|---|---|---|---|---|"]
+             "| observed (Sugiyama 2008, km/h) | mean speed (m/s) | min speed (m/s) | rings with collisions |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m, e in models.items():
         rows = list((e.get("ring") or {}).values())
         if not rows:
             continue
         lines.append(f"| {m} | {sum(r['formed'] for r in rows)}/{len(rows)} | {_f(_median([r['formed_at'] for r in rows]), 0)} "
                      f"| {_f(_median([r['amplitude'] for r in rows]))} | {_f(_median([r['wave_speed_kmh'] for r in rows]), 1)} "
+                     f"| {SUGIYAMA_WAVE_KMH:.0f} "
                      f"| {_f(_median([r['mean_speed'] for r in rows]))} | {_f(min(r['min_speed'] for r in rows))} "
                      f"| {sum(r['collisions'] > 0 for r in rows)}/{len(rows)} |")
     return lines
@@ -82,6 +91,18 @@ def platoon_table(platoon: dict) -> list[str]:
     return lines
 
 
+def real_platoon_table(real: dict) -> list[str]:
+    lines = ["| model | position | chains | spacing RMSE closed loop (m) | open loop (m) | spacing RMSPE closed | open "
+             "| speed RMSPE closed | open | collisions closed / open |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, r in real["models"].items():
+        for k, row in r["by_position"].items():
+            c, o = row["closed"], row["open"]
+            lines.append(f"| {m} | {k} | {row['chains']} | {_f(c['spacing_rmse'])} | {_f(o['spacing_rmse'])} "
+                         f"| {_f(c['spacing_rmspe'], 3)} | {_f(o['spacing_rmspe'], 3)} | {_f(c['speed_rmspe'], 3)} "
+                         f"| {_f(o['speed_rmspe'], 3)} | {c['collisions']} / {o['collisions']} |")
+    return lines
+
+
 def write_traffic_report(res: dict, out: Path) -> Path:
     cfg = res["config"]
     ss, rc, mc = cfg["string_stability"], cfg["ring"], cfg["mix"]
@@ -91,18 +112,24 @@ def write_traffic_report(res: dict, out: Path) -> Path:
              "(`carfollow.sim.chain`, the paper's Eq. 3 for every vehicle); formulas and sources in docs/traffic.md. "
              f"Wall time {res['timings']['total']:.0f} s.", "",
              "## String stability", "",
-             f"Platoons of {ss['n_vehicles']} followers of one driver's model at its equilibrium gap; after "
-             f"{ss['warmup']:g} s the leader brakes at {ss['pulse_decel']:g} m/s^2 for {ss['pulse_seconds']:g} s and back, "
-             f"or oscillates by {ss['sine_amplitude']:g} m/s with periods {', '.join(f'{p:g}' for p in ss['sine_periods'])} s. "
-             "Growth: the geometric mean, over the platoon, of the ratio of the speed-deviation norm (pulse: L2; sine: "
-             f"amplitude) from vehicle i-1 to i; unstable when a growth exceeds 1 + {ss['tolerance']:g} or a vehicle collides. "
-             "One row per model and equilibrium speed, over its drivers.", ""]
+             f"Frequency sweep: one follower of a driver's model at its equilibrium gap; after {ss['warmup']:g} s the "
+             f"leader oscillates by {ss['sine_amplitude']:g} m/s with each of {ss['band_points']} log-spaced periods "
+             f"from {ss['band'][0]:g} to {ss['band'][1]:g} s; after {ss['settle']:g} s more, the gain is the follower's "
+             "speed amplitude over the leader's at that frequency (the car-to-car transfer function). Unstable when the "
+             f"peak gain over the band exceeds 1 + {ss['tolerance']:g} or a vehicle collides (unresponsive: no collision, "
+             "peak gain below 0.01, the follower ignores its leader). Linearised peak: the exact "
+             "transfer function of the model's linearised update on a dense grid (the check; '-' for recurrent models). "
+             f"Pulse: {ss['n_vehicles']} followers, the leader brakes at {ss['pulse_decel']:g} m/s^2 for "
+             f"{ss['pulse_seconds']:g} s and back; growth = geometric mean of the L2-norm ratio per vehicle (reported, "
+             "not the verdict). One row per model and equilibrium speed, over its drivers.", ""]
     lines += string_table(models)
     lines += ["", "## Stop-and-go waves on the ring", "",
               f"{rc['vehicles']} vehicles of one driver's model ({rc['vehicle_length']:g} m long) on a {rc['length']:g} m "
               f"circuit (Sugiyama et al. 2008), started uniform at the median equilibrium speed with vehicle 0 "
               f"{rc['kick']:g} m ahead of its slot; {rc['duration']:g} s, measures after {rc['transient']:g} s. Waves: "
-              f"speed standard deviation above {rc['threshold']:g} m/s. One ring per driver.", ""]
+              f"speed standard deviation above {rc['threshold']:g} m/s. One ring per driver. Sugiyama et al. (2008) observed "
+              f"their jam travelling upstream at about {SUGIYAMA_WAVE_KMH:.0f} km/h; the models' wave speeds are beside "
+              "it (a wave speed is the ground speed of the stop-and-go pattern, negative: upstream).", ""]
     lines += ring_table(models)
     lines += [""]
     for m in models:
@@ -127,6 +154,23 @@ def write_traffic_report(res: dict, out: Path) -> Path:
                   "pooled RMSPE (Eq. 5/6).", ""]
         lines += platoon_table(pl)
         lines += [""]
+    real = res.get("real_platoons")
+    if real:
+        lines += ["## Real platoons: NGSIM I-80 chains", ""]
+        if real.get("skipped"):
+            lines += [f"Skipped: {real['skipped']}.", ""]
+        else:
+            first = next(iter(real["models"].values()), {})
+            lines += [f"The I-80 pairs of `{real['path']}` that chain (a pair's leader is another pair's follower, same "
+                      f"NGSIM file, overlapping times): {real['chains']} chains, with "
+                      f"{', '.join(str(k) for k in real['followers'])} followers behind their first car, over "
+                      f"{', '.join(f'{s:g}' for s in real['seconds'])} s (the window all pairs of a chain cover). The "
+                      "observed first car is replayed; every follower is simulated behind the simulated car ahead "
+                      "(closed loop) and compared with the observed follower at its position (1 = right behind the "
+                      f"first car); open loop = behind its observed leader. Drivers: {first.get('mode', '-')} "
+                      "(median over the model's drivers).", ""]
+            lines += real_platoon_table(real)
+            lines += [""]
     path = out / "TRAFFIC.md"
     write_atomic(path, "\n".join(lines) + "\n")
     return path
