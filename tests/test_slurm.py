@@ -1,13 +1,15 @@
 """The calibration sweeps on a real SLURM scheduler: `python -m carfollow.reproduce launcher=slurm`.
 
 Needs a cluster (`tools/slurm-cluster.sh start`, as .ci/run does; `make slurm-up`); every test here
-skips, saying why, when `sinfo` finds none. The profile is the tiny one cut to two models (DDPGvRT, all
-drivers in one job, and the IDM, one job per driver: both kinds of sweep) without the adaptivity
-stage, which runs in the pipeline's own process: five SLURM jobs, two sbatch calls.
+skips, saying why, when `sinfo` finds none. The profile is the tiny one cut to two models (DDPGvRT, its
+4 drivers split into two jobs of 2 with `drivers_per_job=2`, and the IDM, one job per driver: both kinds
+of sweep) without the adaptivity stage, which runs in the pipeline's own process: six SLURM jobs, two
+sbatch arrays submitted at once.
 
-One SLURM run serves every test (the machine has two cores): its DDPGvRT job is cancelled with
-`scancel` once its first episode is saved, which fails the command, and the same command is run
-again. The uncancelled run it is held against is the local launcher's, for the same seed.
+One SLURM run serves every test (the machine has two cores): its first DDPGvRT job (drivers block 0)
+is cancelled with `scancel` once its first episode is saved, which fails the command, and the same
+command is run again. The uncancelled run it is held against is the local launcher's, for the same
+seed and unsplit: the split run's numbers must be the unsplit run's.
 """
 
 import json
@@ -28,9 +30,10 @@ PROFILE = ["experiment=tiny", "seeds=[0]", "models=[ddpg_vrt,idm]", "adaptivity.
            "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
 # the README's recipe, on the partition and account tools/slurm-cluster.sh makes
 SLURM = ["launcher=slurm", "launcher_args=['hydra.launcher.partition=cpu','hydra.launcher.account=carfollow',"
-         "'hydra.launcher.mem_gb=2','hydra.launcher.timeout_min=20']"]
+         "'hydra.launcher.mem_gb=2','hydra.launcher.timeout_min=20']", "drivers_per_job=2"]
 DRIVERS = 4
-DDPG_JOB = Path("runs/synthetic/ddpg_vrt/driver-all/seed-0")
+DDPG_JOB = Path("runs/synthetic/ddpg_vrt/driver-all-2x0/seed-0")  # drivers block 0, the one cancelled
+DDPG_OTHER = Path("runs/synthetic/ddpg_vrt/driver-all-2x1/seed-0")
 
 
 def slurm_down() -> str | None:
@@ -83,6 +86,15 @@ def numbers(results: dict) -> dict:
     return {"table1": results["table1"], "styles": results["styles"], "models": strip(results["models"])}
 
 
+def flat(x, prefix: str = "") -> dict:
+    """Nested dicts and lists as {path: leaf}."""
+    if isinstance(x, dict):
+        return {k: v for key, val in x.items() for k, v in flat(val, f"{prefix}/{key}").items()}
+    if isinstance(x, list):
+        return {k: v for i, val in enumerate(x) for k, v in flat(val, f"{prefix}[{i}]").items()}
+    return {prefix: x}
+
+
 def sacct(job_ids) -> dict[str, str]:
     out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", ",".join(job_ids)],
                          capture_output=True, text=True, check=True, timeout=30).stdout
@@ -95,9 +107,21 @@ def job_log(out: Path, job_id: str) -> str:
 
 
 def submitted(out: Path) -> list[str]:
-    """The SLURM jobs a run submitted: submitit's folders ``runs/.submitit/<job id>``."""
+    """The sbatch submissions of a run (a job, or an array of tasks): submitit's folders
+    ``runs/.submitit/<job id>`` (an array's tasks have folders ``<array id>_<task>`` beside it)."""
     folder = out / "runs" / ".submitit"
     return sorted((p.name for p in folder.iterdir() if p.name.isdigit()), key=int) if folder.exists() else []
+
+
+def ddpg_block0_task(out: Path) -> str | None:
+    """The array task of the DDPGvRT sweep that trains drivers block 0: task 0 of the array whose
+    task logs are DDPGvRT's (the sweep's jobs are the blocks in order)."""
+    folder = out / "runs" / ".submitit"
+    for array in submitted(out):
+        log = folder / f"{array}_0" / f"{array}_0_0_log.out"
+        if log.exists() and "ddpg_vrt" in log.read_text():
+            return f"{array}_0"
+    return None
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +146,8 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
             while not state.exists() and first.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.2)
             assert state.exists(), f"no saved episode within 600 s: {(root / 'first.log').read_text()[-3000:]}"
-            (cancelled,) = submitted(out)
+            cancelled = ddpg_block0_task(out)
+            assert cancelled, f"no DDPGvRT array task among {submitted(out)}"
             # frozen first (SIGSTOP), so that it cannot finish between this check and the kill
             subprocess.run(["scontrol", "suspend", cancelled], check=True, timeout=30)
             assert not metrics.exists(), "the DDPGvRT job finished before it could be cancelled"
@@ -146,15 +171,20 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
 def test_every_calibration_job_ran_as_a_slurm_job(slurm_run):
     out = slurm_run["out"]
     metrics = {p.parent.relative_to(out): json.loads(p.read_text()) for p in (out / "runs").rglob("metrics.json")}
-    assert len(metrics) == 1 + DRIVERS, sorted(metrics)
+    assert len(metrics) == 2 + DRIVERS, sorted(metrics)  # two DDPGvRT blocks, an IDM job per driver
     ids = {folder: m["slurm_job_id"] for folder, m in metrics.items()}
     assert all(ids.values()) and len(set(ids.values())) == len(ids), ids
-    # one sbatch per sweep: DDPGvRT (a single job: submitit submits no array of one), then the
-    # IDM as an array with a task per driver
+    # the first command submitted both sweeps at once: DDPGvRT as an array of its two driver blocks,
+    # the IDM as an array with a task per driver; the rerun only the cancelled block (a single job:
+    # submitit submits no array of one)
+    ddpg_array = slurm_run["cancelled"].split("_")[0]
+    assert ids[DDPG_OTHER] == f"{ddpg_array}_1" and "_" not in ids[DDPG_JOB], ids
     idm = [i.split("_") for f, i in ids.items() if f.parts[2] == "idm"]
-    assert "_" not in ids[DDPG_JOB] and len({a for a, _ in idm}) == 1, ids
-    assert sorted(t for _, t in idm) == [str(t) for t in range(DRIVERS)], ids
-    assert submitted(out) == [slurm_run["cancelled"], ids[DDPG_JOB], idm[0][0]]
+    assert len({a for a, _ in idm}) == 1 and sorted(t for _, t in idm) == [str(t) for t in range(DRIVERS)], ids
+    assert submitted(out) == sorted([ddpg_array, idm[0][0], ids[DDPG_JOB]], key=int)
+    # both sweeps went out with the first command, although its DDPGvRT sweep failed: one after the
+    # other, the IDM's would have waited for the rerun, after the rerun's DDPGvRT job
+    assert max(int(ddpg_array), int(idm[0][0])) < int(ids[DDPG_JOB])
     states = sacct(ids.values())
     assert states == {i: "COMPLETED" for i in ids.values()}, states
     for folder, job_id in ids.items():  # each job's submitit log is that job's training log
@@ -170,7 +200,14 @@ def test_report_numbers_equal_the_local_launchers(slurm_run, local_results):
     results = json.loads((slurm_run["out"] / "results.json").read_text())
     assert results["config"]["launcher"] == "slurm" and local_results["config"]["launcher"] == "local"
     assert set(results["models"]) == {"ddpg_vrt", "idm"}
-    assert numbers(results) == numbers(local_results)
+    # the split run's numbers are the unsplit run's: every score exactly, the errors the DDPG trainer
+    # records per episode for its selection rules to float rounding (float32 rollouts padded to the
+    # longest period of the batch, which the split changes)
+    got, want = flat(numbers(results)), flat(numbers(local_results))
+    assert got.keys() == want.keys()
+    exact = {k for k, v in want.items() if "/selection/" not in k or not isinstance(v, float)}
+    assert {k: got[k] for k in exact} == {k: want[k] for k in exact}
+    assert {k: got[k] for k in want.keys() - exact} == pytest.approx({k: want[k] for k in want.keys() - exact}, rel=1e-6)
     assert (slurm_run["out"] / "REPORT.md").exists()
 
 

@@ -108,8 +108,11 @@ class DDPGConfig:
     before the key existed. 0: always every training period (docs/deviations.md)."""
 
     # --- execution ------------------------------------------------------------------------------
-    max_agents_per_batch: int = 20
-    """Drivers trained together in lockstep as one batched trainer (speed only; results do not change)."""
+    max_agents_per_batch: int = 60
+    """Agents (drivers x seeds) trained together in lockstep as one batched trainer (speed only;
+    results do not change). 60 holds the paper's 20 drivers x 3 seeds in one trainer, the cheapest
+    packing measured (experiments/bench_lockstep.py --packings: 2.82x one seed at the reaction-time
+    shapes against 3.00x for three trainers of 20; 1.44x against 3.00x at DDPGs/DDPGv's)."""
     flush_denormals: bool = True
     """Treat subnormal floats (below 1.2e-38) as zero while training (``torch.set_flush_denormal``):
     once an actor saturates, its Adam moments decay into the subnormal range, where x86 arithmetic
