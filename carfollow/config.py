@@ -108,6 +108,12 @@ class TrainConfig:
     calibration or last; NNa/RNN train exactly ``epochs``). See docs/deviations.md item 27."""
     threads: int = 1
     """torch intra-op threads (1 keeps parallel sweep jobs from oversubscribing the cores)."""
+    device: str = "cpu"
+    """Where the batched kinds train and simulate: ``cpu`` (default; every result bitwise as
+    before the key existed) or ``cuda`` / ``cuda:N`` (DDPG lockstep trainer, NNa/RNN training,
+    IDM's GA rollouts; Loess and zero stay on the CPU, and scoring for metrics.json always runs
+    there). CUDA results are not bitwise the CPU's (docs/performance.md "GPU" says how close), so
+    the device is part of the job's fingerprint. An unavailable device is an error before any work."""
     force: bool = False
     """Redo a job whose results already exist."""
     redo_changed: bool = False
@@ -160,6 +166,9 @@ class ReproduceConfig:
     """Further overrides for the calibration sweeps, e.g. ``[hydra.launcher.partition=cpu]``."""
     threads: int = 1
     """torch threads per calibration job."""
+    device: str = "cpu"
+    """``device`` of every calibration job (``TrainConfig.device``): ``cpu`` or ``cuda`` / ``cuda:N``,
+    checked before any work."""
     seeds: list[int] = field(default_factory=lambda: [0])
     """Seeds every seeded model is calibrated with (``make reproduce SEEDS=3`` = ``[0, 1, 2]``); the
     first seed's models feed the adaptivity experiment and the report's single-seed keys.

@@ -41,14 +41,14 @@ from . import fingerprint as fp
 from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
 from .data.source import dataset_from_config
-from .errors import JobRefused, full_errors, reported
+from .errors import ConfigError, JobRefused, full_errors, reported
 from .experiments import adaptivity, sweep, validation
 from .experiments.comparison import comparison_stage
 from .experiments.floors import floors_stage
 from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_atomic
 from .models import get_kind
 from .models.checkpoint import fingerprint, fit_key
-from .runtime import prepare_process
+from .runtime import prepare_process, resolve_device
 from .train import CONF_DIR, job_fingerprint
 
 log = logging.getLogger("carfollow.reproduce")
@@ -318,9 +318,30 @@ def claim_folder(cfg: DictConfig, out: Path) -> None:
     write_atomic(record, json.dumps(_claim(cfg), indent=1))
 
 
+#: Launchers whose jobs run on this machine (their device is checked here, before any work).
+LOCAL_LAUNCHERS = ("local", "basic", "submitit_local")
+
+
+def device_to_jobs(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with its ``device`` (when not the CPU) added to ``launcher_args`` as the train
+    override ``device=<d>``: the launcher arguments are the further overrides of every calibration
+    sweep and enter each job's fingerprint check (:func:`_job_current`), so the device reaches
+    every calibration job, and a job fitted on another device is redone. Checked first: a device
+    this machine lacks, when the jobs run here, is a ConfigError before any work."""
+    resolve_device(cfg.device, "device", here=cfg.launcher in LOCAL_LAUNCHERS)
+    named = [a for a in cfg.launcher_args if a.split("=", 1)[0].lstrip("+~") == "device"]
+    if named:
+        raise ConfigError(f"launcher_args holds {named}: set the calibration jobs' device with the key "
+                          f"device=... (now device={cfg.device}), not in launcher_args")
+    if torch.device(cfg.device).type == "cpu":
+        return cfg
+    return OmegaConf.merge(cfg, {"launcher_args": [*cfg.launcher_args, f"device={cfg.device}"]})
+
+
 def _run(cfg: DictConfig, out: Path) -> dict:
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
+    device_to_jobs(cfg)  # its check, before any work
     out = Path(out).resolve()
     check_folder(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
@@ -338,6 +359,7 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
     ds = stages.run("data", dataset_from_config, cfg.data)
     # every job reads exactly the same resolved data
     cfg = OmegaConf.merge(cfg, {"data": {"path": str(Path(cfg.data.path).resolve())}})
+    cfg = device_to_jobs(cfg)  # the device travels to every calibration job as one more override
     claim_folder(cfg, out)
     described = stages.run("describe", describe_stage, ds, out)
     styles = described["styles"]
@@ -402,8 +424,9 @@ def check_folder_first(argv: list[str]) -> None:
     except Exception:  # noqa: BLE001 - a bad override: Hydra's own error says it better
         return
     try:
+        device_to_jobs(cfg)  # an unavailable device, before Hydra writes anything
         check_folder(cfg, Path(cfg.paths.root).resolve())
-    except JobRefused as e:
+    except (JobRefused, ConfigError) as e:
         if full_errors():
             raise
         raise SystemExit(f"error: {e}") from None

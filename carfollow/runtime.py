@@ -121,3 +121,33 @@ def ended_with_parent(poll: float = 0.5, grace: float = 30.0):
         yield
     finally:
         _idle.set()
+
+
+def resolve_device(device: str, key: str = "device", here: bool = True) -> torch.device:
+    """The torch device a ``device=`` setting names (``cpu``, ``cuda``, ``cuda:N``), checked before
+    any work: a device this machine does not have is a :class:`~carfollow.errors.ConfigError`
+    naming the key, not a CUDA error deep inside the first fit. ``here=False`` checks the spelling
+    only (the jobs run elsewhere, e.g. on SLURM nodes, and each checks its own machine)."""
+    from .errors import ConfigError
+
+    text = str(device).strip()
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"{key}={device!r}: not a device; use cpu, cuda or cuda:N") from None
+    if dev.type == "cpu":
+        if dev.index not in (None, 0):
+            raise ConfigError(f"{key}={device!r}: there is one cpu device; use {key}=cpu")
+        return torch.device("cpu")
+    if dev.type != "cuda":
+        raise ConfigError(f"{key}={device!r}: only cpu and cuda (cuda:N) are supported")
+    if not here:
+        return dev
+    if not torch.cuda.is_available():
+        raise ConfigError(f"{key}={device} but torch.cuda.is_available() is False (torch {torch.__version__}, "
+                          f"CUDA build {torch.version.cuda or 'none'}): run on a machine with a CUDA GPU and a "
+                          f"CUDA build of torch, or use {key}=cpu")
+    count = torch.cuda.device_count()
+    if dev.index is not None and dev.index >= count:
+        raise ConfigError(f"{key}={device}: this machine has {count} CUDA device(s) (cuda:0..cuda:{count - 1})")
+    return torch.device("cuda", dev.index if dev.index is not None else torch.cuda.current_device())

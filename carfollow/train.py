@@ -39,7 +39,7 @@ from .errors import ConfigError, reported
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
 from .models import KINDS, FitTask, get_kind, load_checkpoint, load_policy
 from .models.checkpoint import check_owner
-from .runtime import ended_with_parent, prepare_process
+from .runtime import ended_with_parent, prepare_process, resolve_device
 from .sim.scoring import score_policy
 
 log = logging.getLogger("carfollow.train")
@@ -166,6 +166,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict:
     several ``seeds`` it returns ``{"seeds": [...], "per_seed": {"<s>": <a one-seed result>}}``."""
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
+    resolve_device(cfg.device)  # an unavailable device fails here, before the folder is touched
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with exclusive(out_dir / "job"), interrupt_on_signals():
@@ -197,7 +198,8 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
         log.info("... for each of the seeds %s", seeds)
     tasks = [FitTask(model=model_cfg, data=ds.select(drivers), drivers=drivers, seed=s, out_dir=folders[s],
                      log_dir=folders[s] / "tb", config_yaml=config_yaml, force=force, progress=cfg.progress,
-                     selection_holdout=float(cfg.selection_holdout), job=fingerprint.key(fp)) for s in seeds]
+                     selection_holdout=float(cfg.selection_holdout), job=fingerprint.key(fp),
+                     device=str(resolve_device(cfg.device))) for s in seeds]
     clock_path = out_dir / "fit_time.json"
     if force:  # a fresh start: no resuming from, or reusing, the old run's checkpoints
         clock_path.unlink(missing_ok=True)
@@ -270,5 +272,24 @@ def main(cfg: DictConfig) -> None:
         run(cfg, Path(hc.runtime.output_dir))
 
 
+def check_device_first(argv: list[str]) -> None:
+    """The ``device`` a single run's command line names, checked before Hydra writes the job
+    folder's ``.hydra/`` (a multirun's jobs each check theirs in :func:`run`)."""
+    if any(a.startswith("-") for a in argv) or not any(a.split("=", 1)[0] == "device" for a in argv):
+        return
+    from hydra import compose, initialize_config_dir
+
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = compose(config_name="train", overrides=argv)
+    except Exception:  # noqa: BLE001 - a bad override: Hydra's own error says it better
+        return
+    with reported():
+        resolve_device(cfg.device)
+
+
 if __name__ == "__main__":
+    import sys
+
+    check_device_first(sys.argv[1:])
     main()

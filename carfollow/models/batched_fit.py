@@ -15,8 +15,8 @@ log = logging.getLogger(__name__)
 def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_state: Callable[[object, int], dict]
                 ) -> list[dict[str, Path]]:
     """Skip fitted drivers, train the rest of every task (tasks that differ in seed: drivers x
-    seeds) as one batch (``train(groups, seeds, cfg, progress, writers, desc, holdouts) -> (net,
-    logs)``: each driver trains on its calibration periods less the run's selection slice and stops
+    seeds) as one batch (``train(groups, seeds, cfg, progress, writers, desc, holdouts, device) ->
+    (net, logs)``, on the tasks' device: each driver trains on its calibration periods less the run's selection slice and stops
     early on the slice), and save model ``m``'s ``checkpoint_state(net, m)``; one dict per task."""
     from torch.utils.tensorboard import SummaryWriter
 
@@ -32,7 +32,8 @@ def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_sta
     writers = [SummaryWriter(str(tasks[i].log_dir / safe_name(d))) for i, d in todo]
     try:
         net, logs = train([fit for fit, _ in splits], [driver_seed(tasks[i].seed, d) for i, d in todo], cfg,
-                          tasks[0].progress, writers, desc=cfg.name, holdouts=[hold for _, hold in splits])
+                          tasks[0].progress, writers, desc=cfg.name, holdouts=[hold for _, hold in splits],
+                          device=tasks[0].device)
     finally:
         for w in writers:
             w.close()

@@ -81,11 +81,14 @@ class SpacingObjective:
     changed; a constant factor per driver, docs/deviations.md "Metrics").
     """
 
-    def __init__(self, periods: Sequence[Period], cfg: IDMConfig):
+    def __init__(self, periods: Sequence[Period], cfg: IDMConfig, device: str | torch.device = "cpu"):
         periods = list(periods)
         if not periods:
             raise ValueError("IDM calibration needs at least one calibration period")
         self.cfg = cfg
+        # where the populations are simulated; the GA itself (pymoo, numpy) and the fitness
+        # sums stay on the CPU
+        self.device = torch.device(device)
         self.dtype = {"float32": torch.float32, "float64": torch.float64}[cfg.dtype]
         groups = length_buckets([len(p) for p in periods], cfg.bucket_overhead) if cfg.bucket_overhead >= 0 \
             else [list(range(len(periods)))]
@@ -95,15 +98,17 @@ class SpacingObjective:
             batch = PeriodBatch.from_periods([periods[i] for i in g], dtype=self.dtype)
             P, T = batch.v_leader.shape
             chunk = max(1, min(int(cfg.step_elements) // P, int(cfg.max_elements) // (P * T)))
+            observed += float((batch.spacing.double() ** 2 * batch.mask).sum())  # on the CPU, whatever the device
+            if self.device.type != "cpu":
+                batch = batch.to(device=self.device)
             self.buckets.append((batch, T, P, chunk))
-            observed += float((batch.spacing.double() ** 2 * batch.mask).sum())
         self.observed = observed  # Eq. 5's denominator
         self.evaluations = 0
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``X`` (N, 6) -> fitness (N,), spacing RMSPE (N,), collided periods (N,)."""
         N = len(X)
-        params = torch.as_tensor(np.asarray(X), dtype=self.dtype)
+        params = torch.as_tensor(np.asarray(X), dtype=self.dtype, device=self.device)
         error = torch.zeros(N, dtype=torch.float64)
         collisions = torch.zeros(N, dtype=torch.long)
         for batch, _, _, chunk in self.buckets:
@@ -111,8 +116,8 @@ class SpacingObjective:
             for i in range(0, N, size):
                 part = params[i:i + size]
                 roll = simulate(policy_from_config(part, self.cfg), batch, n_models=len(part))
-                error[i:i + size] += squared_error_sum(roll.spacing, batch.spacing, batch.mask).double()
-                collisions[i:i + size] += (roll.collided & (batch.lengths > 0)).sum(dim=-1)
+                error[i:i + size] += squared_error_sum(roll.spacing, batch.spacing, batch.mask).double().cpu()
+                collisions[i:i + size] += (roll.collided & (batch.lengths > 0)).sum(dim=-1).cpu()
         rmspe = torch.sqrt(error / max(self.observed, 1e-300)).numpy()
         coll = collisions.numpy()
         self.evaluations += N
@@ -212,7 +217,8 @@ def stalled(history: Sequence[float], window: int, tolerance: float) -> bool:
     return change / window <= tolerance
 
 
-def run_group(periods: Sequence[Period], cfg: IDMConfig, seeds: Sequence[int], on_generation=None) -> list[RunResult]:
+def run_group(periods: Sequence[Period], cfg: IDMConfig, seeds: Sequence[int], on_generation=None,
+              device: str | torch.device = "cpu") -> list[RunResult]:
     """Advance one GA per seed in lockstep, every generation's populations in one simulator call.
 
     A run stops after ``cfg.max_generations``, or once MATLAB's stall test (:func:`stalled`, window
@@ -222,7 +228,7 @@ def run_group(periods: Sequence[Period], cfg: IDMConfig, seeds: Sequence[int], o
     """
     if cfg.retain_memory:
         retain_freed_memory()
-    objective = SpacingObjective(periods, cfg)
+    objective = SpacingObjective(periods, cfg, device)
     problem = Problem(n_var=len(PARAM_NAMES), n_obj=1, xl=np.asarray(cfg.lower, float),
                       xu=np.asarray(cfg.upper, float))
     runs = [_Run(cfg, problem, s) for s in seeds]
@@ -275,12 +281,14 @@ def retain_freed_memory() -> bool:
 
 
 def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bool = False,
-              desc: str = "idm") -> tuple[RunResult, list[RunResult]]:
+              desc: str = "idm", device: str | torch.device = "cpu") -> tuple[RunResult, list[RunResult]]:
     """Run ``cfg.runs`` independent GAs (seeds ``seed + r``); return the best run and all runs.
 
     Runs advance ``cfg.lockstep`` at a time; with ``cfg.workers > 1`` those groups run in
-    parallel processes. Neither setting changes any result.
+    parallel processes. Neither setting changes any result. ``device``: where the populations'
+    rollouts run (the GA's own arithmetic is pymoo's, on the CPU).
     """
+    device = str(device)  # a string travels to worker processes
     check_config(cfg)
     periods = list(periods)
     seeds = [seed + r for r in range(cfg.runs)]
@@ -290,7 +298,7 @@ def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bo
         bar = tqdm(total=cfg.runs, desc=desc, unit="run", disable=not progress, leave=False)
         with ProcessPoolExecutor(min(cfg.workers, len(groups)), mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker) as pool:
-            for done in as_completed([pool.submit(run_group, periods, cfg, g) for g in groups]):
+            for done in as_completed([pool.submit(run_group, periods, cfg, g, None, device) for g in groups]):
                 group = done.result()
                 results.extend(group)
                 bar.update(len(group))
@@ -303,7 +311,7 @@ def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bo
             bar.update(n_runs)
 
         for g in groups:
-            results.extend(run_group(periods, cfg, g, advance))
+            results.extend(run_group(periods, cfg, g, advance, device))
             bar.set_postfix(best=f"{min(r.fitness for r in results):.4f}", refresh=False)
     bar.close()
     results.sort(key=lambda r: r.seed)
@@ -311,13 +319,14 @@ def calibrate(periods: Sequence[Period], cfg: IDMConfig, seed: int, progress: bo
     return best, results
 
 
-def pick_run(runs: Sequence[RunResult], holdout: Sequence[Period], cfg: IDMConfig) -> tuple[RunResult, dict | None]:
+def pick_run(runs: Sequence[RunResult], holdout: Sequence[Period], cfg: IDMConfig,
+             device: str | torch.device = "cpu") -> tuple[RunResult, dict | None]:
     """The run kept: with a selection slice, the one whose parameters have the lowest fitness (the
     same objective) on the slice, ties to the earlier run; without one, the lowest calibration
     fitness. Returns it and, with a slice, every run's slice fitness/RMSPE/collisions."""
     if not holdout or len(runs) < 2:
         return min(runs, key=lambda r: r.fitness), None
-    fitness, rmspe, coll = SpacingObjective(holdout, cfg)(np.stack([r.params for r in runs]))
+    fitness, rmspe, coll = SpacingObjective(holdout, cfg, device)(np.stack([r.params for r in runs]))
     k = int(np.argmin(fitness))
     return runs[k], {"fitness": fitness.tolist(), "spacing_rmspe": rmspe.tolist(), "collisions": coll.tolist(),
                      "kept_run": k}
@@ -339,8 +348,8 @@ def fit_idm(task: FitTask) -> dict:
         writer = SummaryWriter(str(task.log_dir / str(driver)))
         try:
             base = driver_seed(task.seed, driver)
-            _, runs = calibrate(periods, cfg, base, task.progress, desc=f"idm {driver}")
-            best, on_slice = pick_run(runs, holdout, cfg)
+            _, runs = calibrate(periods, cfg, base, task.progress, desc=f"idm {driver}", device=task.device)
+            best, on_slice = pick_run(runs, holdout, cfg, task.device)
             for run in runs:
                 for gen, (f, e) in enumerate(zip(run.history, run.rmspe_history), start=1):
                     writer.add_scalar(f"run{run.seed - base:02d}/best_fitness", f, gen)

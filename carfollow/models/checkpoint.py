@@ -31,10 +31,24 @@ def save_checkpoint(path: str | Path, kind: str, state: dict[str, Any], config_y
     payload = {"format_version": FORMAT_VERSION, "kind": kind, "config_yaml": config_yaml, "state": state, **extra}
     if owner is not None:
         payload["owner"] = dict(owner)
+    payload = on_cpu(payload)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
     return path
+
+
+def on_cpu(obj: Any) -> Any:
+    """``obj`` with every tensor inside (dicts, lists, tuples) on the CPU: a checkpoint written by a
+    fit on a GPU then loads on a machine without one. A CPU tensor is returned as it is (no copy),
+    so what a CPU fit saves is unchanged."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: on_cpu(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(on_cpu(v) for v in obj)
+    return obj
 
 
 class CheckpointError(UserError, ValueError):

@@ -73,14 +73,24 @@ class BatchedMLP(nn.Module):
 def _select_linear(layer: BatchedLinear, idx: torch.Tensor) -> BatchedLinear:
     new = BatchedLinear.__new__(BatchedLinear)
     nn.Module.__init__(new)
+    idx = idx.to(layer.weight.device)
     new.weight = nn.Parameter(layer.weight.detach()[idx].clone())
     new.bias = nn.Parameter(layer.bias.detach()[idx].clone())
     return new
 
 
+_SCALES: dict[tuple, torch.Tensor] = {}
+
+
 def scale_states(states: torch.Tensor, scale: Sequence[float] = STATE_SCALE) -> torch.Tensor:
     """Divide the last (feature) axis of ``(..., 3)`` states by the fixed scales."""
-    return states / states.new_tensor(scale)
+    # one scale tensor per device and dtype, made once: on a GPU a fresh one would be a
+    # host-to-device copy on every environment step
+    key = (states.device, states.dtype, tuple(float(s) for s in scale))
+    divisor = _SCALES.get(key)
+    if divisor is None:
+        divisor = _SCALES[key] = states.new_tensor(key[2])
+    return states / divisor
 
 
 def restore_rows(net: nn.Module, kept: Sequence[list[torch.Tensor] | None]) -> None:

@@ -135,10 +135,14 @@ class IndexStream:
 
 def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NNaConfig, progress: bool = False,
                writers: Sequence | None = None, desc: str = "nna",
-               holdouts: Sequence[Sequence[Period]] | None = None) -> tuple[BatchedMLP, list[dict]]:
+               holdouts: Sequence[Sequence[Period]] | None = None,
+               device: str | torch.device = "cpu") -> tuple[BatchedMLP, list[dict]]:
     """Fit one network per group of training periods, early-stopped on its ``holdouts`` group (the
     selection slice, :func:`carfollow.models.selection.selection_split`; an empty or missing group:
-    exactly ``epochs`` epochs, the last kept); returns the M networks and per-model logs."""
+    exactly ``epochs`` epochs, the last kept); returns the M networks and per-model logs.
+    ``device``: where the networks train (initial weights and minibatch indices are drawn by CPU
+    generators whatever the device, then moved, so a GPU fit sees the same numbers)."""
+    dev = torch.device(device)
     M, H = len(groups), int(cfg.history)
     if H < 1 or cfg.hidden < 1 or cfg.batch_size < 1 or cfg.epochs < 1 or cfg.patience < 1:
         raise ValueError("nna: history, hidden, batch_size, epochs and patience must be at least 1")
@@ -156,12 +160,12 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
         hold_y.append(hy)
         streams.append(IndexStream(len(x), torch.Generator().manual_seed(seed + 1)))
         inits.append(torch.Generator().manual_seed(seed))
-    net = BatchedMLP(M, 3 * H, cfg.hidden, 1, inits)
+    net = BatchedMLP(M, 3 * H, cfg.hidden, 1, inits).to(dev)
     policy = MLPPolicy(net, H, cfg.action_bound)
-    X, _ = padded(train_x)
-    Y, _ = padded(train_y)
-    HX, hmask = padded(hold_x)
-    HY, _ = padded(hold_y)
+    X, _ = (t.to(dev) for t in padded(train_x))
+    Y, _ = (t.to(dev) for t in padded(train_y))
+    HX, hmask = (t.to(dev) for t in padded(hold_x))
+    HY, _ = (t.to(dev) for t in padded(hold_y))
     hmask_f = hmask.float()
     n_hold = hmask_f.sum(dim=1)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -171,12 +175,12 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
     stopper = KeepBest(M, cfg.patience, cfg.epochs)
     done = stopper.done
     epoch = [0] * M
-    running = torch.zeros(M)
+    running = torch.zeros(M, device=dev)
     logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_mse": math.nan, "train_mse": math.nan} for _ in range(M)]
     bar = tqdm(total=total, desc=desc, unit="step", disable=not progress, leave=False)
     step = 0
     while not all(done) and step < total:
-        idx = torch.stack([s.take(B) for s in streams])  # (M, B)
+        idx = torch.stack([s.take(B) for s in streams]).to(dev)  # (M, B)
         xb = torch.gather(X, 1, idx[..., None, None].expand(M, B, H, 3))
         yb = torch.gather(Y, 1, idx)
         per_model = ((policy.predict(xb) - yb) ** 2).mean(dim=1)

@@ -49,6 +49,12 @@ class FitTask:
     selection_holdout: float = DEFAULT_HOLDOUT
     """Share of each driver's calibration periods held out for selection and early stopping, the
     same for every kind of a run (:mod:`carfollow.models.selection`); 0 holds out nothing."""
+    device: str = "cpu"
+    """Torch device the fit computes on (``TrainConfig.device``: ``cpu``, ``cuda``, ``cuda:N``;
+    checked by :func:`carfollow.runtime.resolve_device` before the job starts). Kinds with a
+    device path (DDPG, NNa, RNN, IDM's GA rollouts) build their tensors there; the others (Loess,
+    zero) ignore it. Random streams stay CPU generators whatever the device, and checkpoints are
+    written as CPU tensors, so a model fitted on a GPU loads anywhere."""
     job: str = ""
     """The job's fingerprint key (:func:`carfollow.fingerprint.key`), recorded in every checkpoint
     it writes; empty for fits outside a ``carfollow.train`` job (then only kind, model, driver

@@ -94,7 +94,7 @@ class RNNNet(nn.Module):
     def select(self, index: Sequence[int]) -> RNNNet:
         idx = torch.as_tensor(list(index), dtype=torch.long)
         clone = RNNNet(len(idx), self.hidden, generators([0] * len(idx)))  # weights overwritten below
-        clone.load_state_dict({k: v.detach()[idx].clone() for k, v in self.state_dict().items()})
+        clone.load_state_dict({k: v.detach()[idx.to(v.device)].clone() for k, v in self.state_dict().items()})
         return clone
 
 
@@ -150,10 +150,14 @@ def clip_per_model(params: Sequence[torch.Tensor], max_norm: float) -> torch.Ten
 
 def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RNNConfig, progress: bool = False,
                writers: Sequence | None = None, desc: str = "rnn",
-               holdouts: Sequence[Sequence[Period]] | None = None) -> tuple[RNNNet, list[dict]]:
+               holdouts: Sequence[Sequence[Period]] | None = None,
+               device: str | torch.device = "cpu") -> tuple[RNNNet, list[dict]]:
     """Fit one RNN per group of training periods, early-stopped on its ``holdouts`` group (the
     selection slice, :func:`carfollow.models.selection.selection_split`; an empty or missing group:
-    exactly ``epochs`` epochs, the last kept); returns the M RNNs and per-model logs."""
+    exactly ``epochs`` epochs, the last kept); returns the M RNNs and per-model logs.
+    ``device``: where the RNNs train and their periods are simulated (initial weights and
+    minibatch order come from CPU generators whatever the device)."""
+    dev = torch.device(device)
     if cfg.hidden < 1 or cfg.epochs < 1 or cfg.patience < 1 or cfg.batch_periods < 0:
         raise ValueError("rnn: hidden, epochs and patience must be at least 1, batch_periods at least 0")
     M = len(groups)
@@ -165,11 +169,12 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
         hold_groups.append(hold_p)
         streams.append(IndexStream(len(fit_p), torch.Generator().manual_seed(seed + 1)))
         inits.append(torch.Generator().manual_seed(seed))
-    net = RNNNet(M, cfg.hidden, inits)
+    net = RNNNet(M, cfg.hidden, inits).to(dev)
     policy = RNNPolicy(net, cfg.action_bound)
-    train = PeriodBatch.stack(fit_groups, dtype=torch.float32)
+    train = PeriodBatch.stack(fit_groups, dtype=torch.float32).to(device=dev)
     has_hold = [len(h) > 0 for h in hold_groups]
-    hold = PeriodBatch.stack([h if h else g[:1] for h, g in zip(hold_groups, fit_groups)], dtype=torch.float32)
+    hold = PeriodBatch.stack([h if h else g[:1] for h, g in zip(hold_groups, fit_groups)],
+                             dtype=torch.float32).to(device=dev)
     # One minibatch size for all (a tensor shape): a driver with fewer periods repeats some in a batch.
     k = cfg.batch_periods or max(len(g) for g in fit_groups)
     steps_per_epoch = [math.ceil(len(g) / k) for g in fit_groups]
@@ -178,13 +183,13 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
     stopper = KeepBest(M, cfg.patience, cfg.epochs)
     done = stopper.done
     epoch = [0] * M
-    running = torch.zeros(M)
+    running = torch.zeros(M, device=dev)
     logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_loss": math.nan, "train_loss": math.nan}
             for _ in range(M)]
     bar = tqdm(total=total, desc=desc, unit="update", disable=not progress, leave=False)
     step = 0
     while not all(done) and step < total:
-        idx = torch.stack([s.take(k) for s in streams])
+        idx = torch.stack([s.take(k) for s in streams]).to(dev)
         roll = simulate(policy, select_rows(train, idx), n_models=M, grad=True)
         per_model = spacing_loss(roll, cfg.min_spacing_obs)
         opt.zero_grad(set_to_none=True)

@@ -130,6 +130,7 @@ def evaluate(rollout: Rollout, per_period: bool = False) -> dict[str, torch.Tens
 def summarize(metrics: dict[str, torch.Tensor]) -> list[dict[str, float]]:
     """Per-model metrics as plain floats, one dict per model, for logs and JSON."""
     n = next(iter(metrics.values())).shape[0]
+    metrics = {k: v.cpu() for k, v in metrics.items()}  # one copy each from a GPU, not one per number
     return [{k: (int(v[i]) if k in ("collisions", "periods", "samples") else float(v[i])) for k, v in metrics.items()}
             for i in range(n)]
 
@@ -142,7 +143,7 @@ def evaluate_groups(rollout: Rollout, groups: torch.Tensor, n_groups: int) -> di
     M = rollout.speed.shape[0]
 
     def per_group(x: torch.Tensor) -> torch.Tensor:  # (M, P) -> (M, G)
-        return torch.zeros(M, n_groups, dtype=x.dtype).index_add_(1, groups, x)
+        return torch.zeros(M, n_groups, dtype=x.dtype, device=x.device).index_add_(1, groups.to(x.device), x)
 
     m0 = after_start(obs.mask).to(rollout.speed.dtype)  # RMSPE sums leave out t = 0 (module docstring)
     sse_s = per_group(((rollout.spacing - obs.spacing) ** 2 * m0).sum(-1))

@@ -73,7 +73,7 @@ def fit_many(tasks: list[FitTask], state_dir: Path) -> list[dict[str, Path]]:
                                policy_paths=paths, config_yaml=first.config_yaml, progress=first.progress,
                                on_episode=on_episode, seeds=[t.seed for t, _ in chunk],
                                holdout=first.selection_holdout, log_dirs=[t.log_dir / safe_name(d) for t, d in chunk],
-                               owners=[t.owner(d) for t, d in chunk])
+                               owners=[t.owner(d) for t, d in chunk], device=first.device)
         trainer.run(resume=not first.force)
     return [{d: t.checkpoint_path(d) for d in t.drivers} for t in tasks]
 

@@ -33,12 +33,12 @@ class AdamClock:
     the caller passes the same mask object.
     """
 
-    def __init__(self, n_agents: int, beta1: float = 0.9, beta2: float = 0.999, dtype=torch.float32):
+    def __init__(self, n_agents: int, beta1: float = 0.9, beta2: float = 0.999, dtype=torch.float32, device=None):
         self.beta1, self.beta2, self.dtype = float(beta1), float(beta2), dtype
-        self.steps = torch.zeros(n_agents, dtype=torch.long)
+        self.steps = torch.zeros(n_agents, dtype=torch.long, device=device)
         # beta^t per agent, in double precision like torch.optim.Adam's Python-float bias correction
-        self.b1t = torch.ones(n_agents, dtype=torch.float64)
-        self.b2t = torch.ones(n_agents, dtype=torch.float64)
+        self.b1t = torch.ones(n_agents, dtype=torch.float64, device=device)
+        self.b2t = torch.ones(n_agents, dtype=torch.float64, device=device)
         self._mask = None
 
     def tick(self, mask: torch.Tensor):
@@ -76,11 +76,12 @@ class BatchedAdam:
     keep parameters and moments unchanged."""
 
     def __init__(self, n_agents: int, n_params: int, lr: float, beta1: float = 0.9, beta2: float = 0.999,
-                 eps: float = 1e-8, dtype=torch.float32, clock: AdamClock | None = None, weight_decay: float = 0.0):
+                 eps: float = 1e-8, dtype=torch.float32, clock: AdamClock | None = None, weight_decay: float = 0.0,
+                 device=None):
         self.lr, self.eps, self.weight_decay = float(lr), float(eps), float(weight_decay)
-        self.clock = clock or AdamClock(n_agents, beta1, beta2, dtype)
-        self.m = torch.zeros(n_agents, n_params, dtype=dtype)
-        self.v = torch.zeros(n_agents, n_params, dtype=dtype)
+        self.clock = clock or AdamClock(n_agents, beta1, beta2, dtype, device)
+        self.m = torch.zeros(n_agents, n_params, dtype=dtype, device=device)
+        self.v = torch.zeros(n_agents, n_params, dtype=dtype, device=device)
 
     @property
     def steps(self) -> torch.Tensor:
@@ -193,14 +194,16 @@ class DDPGLearner:
                  actor_lr: float, critic_lr: float, beta1: float = 0.9, beta2: float = 0.999, eps: float = 1e-8,
                  critic_weight_decay: float = 0.0):
         K = params.shape[0]
+        dev = params.device  # every table lives where the parameters do
         self.layout, self.columns = layout, columns
         self.gamma, self.tau = float(gamma), float(tau)
         self.params = params
         self.targets = params.clone()
-        self.clock = AdamClock(K, beta1, beta2, params.dtype)
-        self.actor_opt = BatchedAdam(K, layout.actor.numel, actor_lr, eps=eps, dtype=params.dtype, clock=self.clock)
+        self.clock = AdamClock(K, beta1, beta2, params.dtype, dev)
+        self.actor_opt = BatchedAdam(K, layout.actor.numel, actor_lr, eps=eps, dtype=params.dtype, clock=self.clock,
+                                     device=dev)
         self.critic_opt = BatchedAdam(K, layout.critic.numel, critic_lr, eps=eps, dtype=params.dtype,
-                                      clock=self.clock, weight_decay=critic_weight_decay)
+                                      clock=self.clock, weight_decay=critic_weight_decay, device=dev)
         self.nets = layout.views(self.params)
         self.target_nets = layout.views(self.targets)
         self._actor_params = self.params[:, layout.actor_cols]
@@ -210,8 +213,8 @@ class DDPGLearner:
                       slice(c.terminated, c.terminated + 1), c.next_actor_input, c.next_critic_state)
         # per agent, summed over updates: critic loss, Q(s, a), -Q(s, mu(s)); and the step count
         # at the last take_stats
-        self.stats = torch.zeros(K, 3, dtype=params.dtype)
-        self._steps_at_take = torch.zeros(K, dtype=torch.long)
+        self.stats = torch.zeros(K, 3, dtype=params.dtype, device=dev)
+        self._steps_at_take = torch.zeros(K, dtype=torch.long, device=dev)
         self._mask = None
 
     def td_target(self, rows: torch.Tensor) -> torch.Tensor:

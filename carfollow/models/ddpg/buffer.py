@@ -80,17 +80,17 @@ class Columns:
 
 
 class ReplayBuffer:
-    def __init__(self, n_agents: int, capacity: int, columns: Columns, dtype=torch.float32):
+    def __init__(self, n_agents: int, capacity: int, columns: Columns, dtype=torch.float32, device=None):
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
         self.columns = columns
-        self.table = torch.zeros(n_agents, capacity + 1, columns.width, dtype=dtype)
-        self.pos = torch.zeros(n_agents, dtype=torch.long)
-        self.size = torch.zeros(n_agents, dtype=torch.long)
-        self._agents = torch.arange(n_agents)
+        self.table = torch.zeros(n_agents, capacity + 1, columns.width, dtype=dtype, device=device)
+        self.pos = torch.zeros(n_agents, dtype=torch.long, device=device)
+        self.size = torch.zeros(n_agents, dtype=torch.long, device=device)
+        self._agents = torch.arange(n_agents, device=device)
         self._full = False  # every agent's ring is full: sizes stop changing
-        self._ones = torch.ones(n_agents, 1, dtype=dtype)
+        self._ones = torch.ones(n_agents, 1, dtype=dtype, device=device)
         self._flat = self.table.view(n_agents * (capacity + 1), columns.width)
         self._offsets = (self._agents * (capacity + 1)).unsqueeze(1)
 

@@ -49,7 +49,8 @@ class Step(NamedTuple):
 class ReplayEnv:
     def __init__(self, periods: Sequence[Sequence[Period]], reward: str = "speed", history: int = 1,
                  n_extra: int = 0, reward_eps: float = 1e-2, reward_floor: float = 1.0,
-                 collision_penalty: float = -10.0, max_acc: float = 3.0, dt: float = DT, dtype=torch.float32):
+                 collision_penalty: float = -10.0, max_acc: float = 3.0, dt: float = DT, dtype=torch.float32,
+                 device=None):
         if reward not in ("speed", "spacing"):
             raise ValueError(f"reward must be 'speed' or 'spacing', got {reward!r}")
         self.periods = [list(g) for g in periods]
@@ -64,8 +65,9 @@ class ReplayEnv:
         self.max_acc = float(max_acc)
         self.dt = float(dt)
         self.dtype = dtype
-        self._agents = torch.arange(self.K)
-        self.active = torch.zeros(self.K, dtype=torch.bool)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._agents = torch.arange(self.K, device=self.device)
+        self.active = torch.zeros(self.K, dtype=torch.bool, device=self.device)
 
     @property
     def n_state(self) -> int:
@@ -76,7 +78,7 @@ class ReplayEnv:
         orders = orders or [range(len(g)) for g in self.periods]
         traces = [_trace([self.periods[k][i] for i in orders[k]], self.reward_kind, self.floor)
                   for k in range(self.K)]
-        self.lengths = torch.tensor([len(tr) for tr, _, _ in traces], dtype=torch.long)
+        self.lengths = torch.tensor([len(tr) for tr, _, _ in traces], dtype=torch.long, device=self.device)
         L = int(self.lengths.max()) + 1  # idle agents read (harmlessly) one padding sample
         data = np.zeros((self.K, L, N_CHANNELS))
         next_start = np.zeros((self.K, L), dtype=np.int64)
@@ -88,13 +90,14 @@ class ReplayEnv:
             next_start[k, :n] = ns
             next_start[k, n:] = n
             first[k] = init
-        self.data = torch.as_tensor(data, dtype=self.dtype)
-        self.next_start = torch.as_tensor(next_start)
-        raw = torch.as_tensor(first, dtype=self.dtype)
-        self.pos = torch.zeros(self.K, dtype=torch.long)
+        # laid out on the CPU (numpy), then one copy each to the device
+        self.data = torch.as_tensor(data, dtype=self.dtype, device=self.device)
+        self.next_start = torch.as_tensor(next_start, device=self.device)
+        raw = torch.as_tensor(first, dtype=self.dtype, device=self.device)
+        self.pos = torch.zeros(self.K, dtype=torch.long, device=self.device)
         self.speed, self.rel_speed, self.spacing = raw.unbind(1)
         self.window = initial_history(scale_states(raw), self.history)
-        self.extra = torch.zeros(self.K, self.n_extra, dtype=self.dtype)
+        self.extra = torch.zeros(self.K, self.n_extra, dtype=self.dtype, device=self.device)
         self._set_active(self.lengths > 1)
 
     def _set_active(self, active: torch.Tensor) -> None:

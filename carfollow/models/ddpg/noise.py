@@ -18,9 +18,9 @@ import torch
 
 class OUNoise:
     def __init__(self, n_agents: int, theta: float = 0.15, sigma: float = 0.2, dt: float = 1.0, mu: float = 0.0,
-                 dtype=torch.float32):
+                 dtype=torch.float32, device=None):
         self.theta, self.sigma, self.dt, self.mu = float(theta), float(sigma), float(dt), float(mu)
-        self.x = torch.full((n_agents,), self.mu, dtype=dtype)
+        self.x = torch.full((n_agents,), self.mu, dtype=dtype, device=device)
         self._decay = 1.0 - self.theta * self.dt
         self._scale = self.sigma * math.sqrt(self.dt)
 
@@ -47,4 +47,4 @@ class OUNoise:
         return {"x": self.x.clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.x = state["x"].clone().to(self.x.dtype)
+        self.x = state["x"].to(device=self.x.device, dtype=self.x.dtype, copy=True)

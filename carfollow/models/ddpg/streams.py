@@ -10,6 +10,14 @@ so the sequence an agent sees depends on its own consumption only.
 
 A checkpoint stores, per agent, the generator state from before its current block was drawn and
 the position in that block: loading redraws the block and continues exactly.
+
+On a GPU (``device=cuda``) the generators stay CPU generators and each block is drawn on the CPU,
+then copied to the card: a trainer on the GPU consumes exactly the random numbers the CPU trainer
+does, so the two differ only by float rounding (which is what makes a CUDA run comparable with the
+CPU's at all; CUDA's own generators draw other numbers). The cost is one host-to-device copy of
+``noise_block`` entries per agent and purpose when its block runs out (the minibatch indices:
+512 x 256 floats, 0.5 MB, per agent every 512 steps) and the CPU time to draw them; see
+docs/performance.md "GPU".
 """
 
 from __future__ import annotations
@@ -49,16 +57,17 @@ def replay_draw(batch_size: int) -> Callable[[torch.Generator, int], torch.Tenso
 
 class BlockStream:
     def __init__(self, gens: Sequence[torch.Generator], block: int,
-                 draw: Callable[[torch.Generator, int], torch.Tensor], dtype=torch.float32):
+                 draw: Callable[[torch.Generator, int], torch.Tensor], dtype=torch.float32, device=None):
         self.gens = list(gens)
         self.size = int(block)
         self.draw = draw
         self.dtype = dtype
         self.start_states = [g.get_state() for g in self.gens]
-        self.block = torch.stack([draw(g, self.size) for g in self.gens]).to(dtype)
-        self.ptr = torch.zeros(len(self.gens), dtype=torch.long)
+        # drawn by the CPU generators, then moved (a no-op on the CPU)
+        self.block = torch.stack([draw(g, self.size) for g in self.gens]).to(dtype).to(device)
+        self.ptr = torch.zeros(len(self.gens), dtype=torch.long, device=self.block.device)
         self._flat = self.block.view(len(self.gens) * self.size, *self.block.shape[2:])
-        self._offsets = torch.arange(len(self.gens)) * self.size
+        self._offsets = torch.arange(len(self.gens), device=self.block.device) * self.size
         self._left = self.size  # a lower bound on every agent's remaining entries
 
     def take(self, consume: torch.Tensor) -> torch.Tensor:
@@ -74,7 +83,7 @@ class BlockStream:
     def _refill(self) -> None:
         for k in torch.nonzero(self.ptr >= self.size).flatten().tolist():
             self.start_states[k] = self.gens[k].get_state()
-            self.block[k] = self.draw(self.gens[k], self.size).to(self.dtype)
+            self.block[k].copy_(self.draw(self.gens[k], self.size).to(self.dtype))
             self.ptr[k] = 0
         self._left = self.size - int(self.ptr.max())
 
@@ -87,6 +96,6 @@ class BlockStream:
         for k, (g, s) in enumerate(zip(self.gens, state["start_states"])):
             g.set_state(s)
             self.start_states[k] = s.clone()
-            self.block[k] = self.draw(g, self.size).to(self.dtype)
+            self.block[k].copy_(self.draw(g, self.size).to(self.dtype))
         self.ptr.copy_(state["ptr"])
         self._left = self.size - int(self.ptr.max())

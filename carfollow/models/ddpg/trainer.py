@@ -136,8 +136,11 @@ class BatchTrainer:
                  config_yaml: str = "", progress: bool = True,
                  on_episode: Callable[[BatchTrainer, int], None] | None = None, seeds: Sequence[int] | None = None,
                  holdout: float = DEFAULT_HOLDOUT, log_dirs: Sequence[Path] | None = None,
-                 owners: Sequence[dict] | None = None):
+                 owners: Sequence[dict] | None = None, device: str | torch.device = "cpu"):
         self.cfg = check_config(cfg)
+        # every table, the environment and the episode scoring live here; the random streams stay
+        # CPU generators (:mod:`.streams`), the weights are drawn on the CPU and moved
+        self.device = torch.device(device)
         self.drivers = [str(d) for d in drivers]
         self.K = K = len(self.drivers)
         # each agent's policy checkpoint records the job it belongs to (FitTask.owner)
@@ -167,17 +170,18 @@ class BatchTrainer:
         n_extra = self.layout.critic.n_in - self.layout.actor.n_in - 1
         self.columns = Columns(3 * cfg.history, n_extra)
         self.gens = agent_generators(self.seeds, self.drivers)
-        params = init_table(self.layout, self.gens["init"], cfg.final_init)
+        params = init_table(self.layout, self.gens["init"], cfg.final_init).to(self.device)
         self.learner = DDPGLearner(self.layout, self.columns, params, cfg.gamma, cfg.tau, cfg.actor_lr,
                                    cfg.critic_lr, cfg.adam_beta1, cfg.adam_beta2, cfg.adam_eps,
                                    cfg.critic_weight_decay)
-        self.buffer = ReplayBuffer(K, cfg.buffer_size, self.columns)
-        self.noise = OUNoise(K, cfg.ou_theta, cfg.ou_sigma, cfg.ou_dt)
-        self.explore = BlockStream(self.gens["explore"], cfg.noise_block, explore_draw)
-        self.replay = BlockStream(self.gens["replay"], cfg.noise_block, replay_draw(cfg.batch_size))
+        dev = self.device
+        self.buffer = ReplayBuffer(K, cfg.buffer_size, self.columns, device=dev)
+        self.noise = OUNoise(K, cfg.ou_theta, cfg.ou_sigma, cfg.ou_dt, device=dev)
+        self.explore = BlockStream(self.gens["explore"], cfg.noise_block, explore_draw, device=dev)
+        self.replay = BlockStream(self.gens["replay"], cfg.noise_block, replay_draw(cfg.batch_size), device=dev)
         self.env = ReplayEnv([a.train for a in self.agents], cfg.reward, cfg.history, n_extra, cfg.reward_eps,
-                             cfg.reward_floor, cfg.collision_penalty, cfg.max_acc)
-        self.steps = torch.zeros(K, dtype=torch.long)  # environment steps taken, per agent, whole run
+                             cfg.reward_floor, cfg.collision_penalty, cfg.max_acc, device=dev)
+        self.steps = torch.zeros(K, dtype=torch.long, device=dev)  # environment steps taken, per agent, whole run
         self.episodes_done = 0
         self._drawn: list[list[int] | None] = [None] * K  # the current episode's draw, per agent
         self.history: list[list[dict]] = [[] for _ in range(K)]
@@ -185,8 +189,8 @@ class BatchTrainer:
         critic = self.learner.params[:, self.layout.critic_cols]
         # each rule's episode's actor, and its critic (the adaptivity experiment starts from both)
         self.best = {r: {"actor": actor.clone(), "critic": critic.clone(),
-                         "score": torch.full((K,), math.inf, dtype=torch.float64),
-                         "episode": torch.zeros(K, dtype=torch.long)} for r in TRACKED_RULES}
+                         "score": torch.full((K,), math.inf, dtype=torch.float64, device=dev),
+                         "episode": torch.zeros(K, dtype=torch.long, device=dev)} for r in TRACKED_RULES}
         # yardsticks: zero acceleration, and the untrained actor ("episode 0")
         self.reference = {"zero": self._score(ZeroPolicy()), "initial": self._score(self.policy())}
         self.last_rate = 0.0
@@ -216,7 +220,7 @@ class BatchTrainer:
                     DDPGPolicy(policy.actor.select(idx), policy.history, policy.max_acc, policy.state_scale)
                 part = [groups[k] for k in idx]
                 if any(part):
-                    for k, sc in zip(idx, score_stacked(sub, part)):
+                    for k, sc in zip(idx, score_stacked(sub, part, device=self.device)):
                         scores[k] = sc
             out[split] = [s if g else {} for s, g in zip(scores, groups)]
         return out
@@ -279,8 +283,8 @@ class BatchTrainer:
         uniform_warmup = cfg.warmup_policy == "uniform"
         updates = cfg.updates_per_step
         steps0 = self.steps.clone()
-        reward_sum = torch.zeros(K, dtype=torch.float64)
-        collisions = torch.zeros(K, dtype=torch.long)
+        reward_sum = torch.zeros(K, dtype=torch.float64, device=self.device)
+        collisions = torch.zeros(K, dtype=torch.long, device=self.device)
         # The masks change only when a period ends or an agent reaches replay_start: recompute
         # them then, not on every step (each recomputation costs a few host syncs).
         m = self._masks()
@@ -317,7 +321,7 @@ class BatchTrainer:
             self._compact(part, None)
         out = learner.take_stats()
         out.update(reward_sum=reward_sum, steps=self.steps - steps0, collisions=collisions)
-        return out
+        return {k: v.cpu() for k, v in out.items()}  # read number by number by the bookkeeping
 
     def _compact(self, part: _Subset | None, m: _Masks | None) -> _Subset | None:
         """The learner for this step on: while only some agents learn (the others have finished
@@ -334,13 +338,14 @@ class BatchTrainer:
         if learn is None:
             return None
         agents = learn.nonzero().squeeze(1)
-        return _Subset(learn.clone(), agents, self.learner.subset(agents), torch.ones(len(agents), dtype=torch.bool))
+        return _Subset(learn.clone(), agents, self.learner.subset(agents),
+                       torch.ones(len(agents), dtype=torch.bool, device=self.device))
 
     # --- bookkeeping -----------------------------------------------------------------------------
     def _rule_scores(self, metrics: dict[str, list[dict]]) -> dict[str, torch.Tensor]:
         def col(split: str, key: str = "spacing_rmspe", missing: float = math.inf) -> torch.Tensor:
             vals = [m.get(key, missing) for m in metrics[split]] if split in metrics else [missing] * self.K
-            t = torch.tensor(vals, dtype=torch.float64)
+            t = torch.tensor(vals, dtype=torch.float64, device=self.device)
             return torch.nan_to_num(t, nan=math.inf, posinf=math.inf)
 
         cal = col("calibration")
@@ -498,7 +503,7 @@ class BatchTrainer:
         for g, s in zip(self.gens["episode"], state.get("episode_draw", [])):
             g.set_state(s)
         self.history = [list(h) for h in state["history"]]
-        self.best = {r: {key: t.clone() for key, t in b.items()} for r, b in state["best"].items()}
+        self.best = {r: {key: t.to(self.device, copy=True) for key, t in b.items()} for r, b in state["best"].items()}
         for b in self.best.values():  # a state saved before critics were kept: the current ones
             b.setdefault("critic", self.learner.params[:, self.layout.critic_cols].clone())
         self.reference["initial"] = state["initial"]
