@@ -4,6 +4,7 @@
     python -m carfollow.train model=idm driver=all
     python -m carfollow.train -m model=ddpg_s,ddpg_v driver=0,1,2 seed=0,1 hydra/launcher=local
     python -m carfollow.train model=ddpg_v driver=all seeds=[0,1,2]   # 3 seeds in one process
+    python -m carfollow.train model=ddpg_v device=cuda                # on a CUDA GPU
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration

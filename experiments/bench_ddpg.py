@@ -3,6 +3,18 @@ Stable-Baselines3 DDPG with the same settings, side by side in one run, on one t
 
     python experiments/bench_ddpg.py            # paper settings: replay start 7000, 3 repeats
     python experiments/bench_ddpg.py --quick    # replay start 1000, fewer timed steps, 1 repeat
+    python experiments/bench_ddpg.py --device cuda                            # K = 20, 60, 240: GPU beside CPU
+    python experiments/bench_ddpg.py --device cuda --history 10 --hidden 100  # the RT variants' shapes
+    python experiments/bench_ddpg.py --device cpu                             # the CPU column alone
+
+With ``--device`` the SB3 comparison is left out: the trainer runs at K = 20, 60 and 240 agents in
+lockstep (``--agents``; 20 = the paper's drivers, 60 = 20 drivers x 3 seeds, one variant's whole
+3-seed sweep in one trainer; 240 = four times that, where a GPU should stop being bound by kernel
+launches) on that device and on the CPU (one thread), one timed learning episode
+each after replay start, and the table gives agent-steps/s side by side (``--no-cpu``: the
+device's column alone). The CPU episode is short (4 periods of 30 s, replay start 300) so that
+K = 240 stays a minute or so; the agent-steps/s do not depend on the episode length once learning
+runs. On CUDA the clock is read after ``torch.cuda.synchronize()``.
 
 What is timed: agent-steps per second after replay start, i.e. one environment step plus one
 DDPG update (Algorithm 1) per agent-step. Settings (DDPGv, Table 2): actor and critic with one
@@ -25,6 +37,7 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -69,17 +82,29 @@ def ddpg_config(replay_start: int) -> DDPGConfig:
     return DDPGConfig(name="ddpg_v", reward="speed", history=1, hidden=30, replay_start=replay_start, selection="last")
 
 
-def time_ours(n_agents: int, replay_start: int, timed_steps: int, n_periods: int, length: int) -> dict:
+def _sync(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_ours(n_agents: int, replay_start: int, timed_steps: int, n_periods: int, length: int,
+              device: str = "cpu", history: int = 1, hidden: int = 30) -> dict:
     """Agent-steps/s of whole episodes run after every agent has passed replay start."""
     ds = dataset(n_agents, n_periods, length)
-    trainer = BatchTrainer(ddpg_config(replay_start), ds.drivers, ds, seed=0,
-                           state_path=Path("/nonexistent/never-written.pt"), progress=False, holdout=0.0)
+    # history > 1: the RT variants' critic, which also reads the earlier actions (DDPGvRT)
+    cfg = replace(ddpg_config(replay_start), history=history, hidden=hidden, critic_action_history=history > 1,
+                  max_agents_per_batch=max(n_agents, 20))
+    trainer = BatchTrainer(cfg, ds.drivers, ds, seed=0,
+                           state_path=Path("/nonexistent/never-written.pt"), progress=False, holdout=0.0,
+                           device=device)
     while int(trainer.steps.min()) < replay_start:  # random policy, filling the memory: not timed
         trainer.run_episode()
     steps, seconds, cpu = 0, 0.0, 0.0
     while steps < timed_steps * n_agents:
+        _sync(device)
         t0, c0 = time.perf_counter(), time.process_time()
         stats = trainer.run_episode()
+        _sync(device)
         seconds += time.perf_counter() - t0
         cpu += time.process_time() - c0
         steps += int(stats["steps"].sum())
@@ -135,14 +160,65 @@ def time_sb3(replay_start: int, timed_steps: int, n_periods: int, length: int) -
             "cpu_rate": timed_steps / cpu}
 
 
+def device_table(args) -> None:
+    """``--device``: agent-steps/s at each K on the device beside the CPU's."""
+    from carfollow.runtime import resolve_device
+
+    device = str(resolve_device(args.device, "--device"))
+    on_gpu = torch.device(device).type != "cpu"
+    name = torch.cuda.get_device_name(device) if on_gpu else "CPU"
+    replay_start = args.replay_start or 300
+    n_periods, length = 4, 301  # 1200 steps per episode: replay start, then ~900 learning steps
+    rows = []
+    for K in args.agents:
+        row = {"K": K}
+        # one learning episode: all of it past replay start, whatever the episode's length
+        steps = args.steps or (n_periods * (length - 1) - replay_start)
+        if on_gpu:
+            row[device] = time_ours(K, replay_start, steps, n_periods, length, device, args.history, args.hidden)
+        if not on_gpu or (not args.no_cpu and (args.cpu_agents is None or K in args.cpu_agents)):
+            row["cpu"] = time_ours(K, replay_start, steps, n_periods, length, "cpu", args.history, args.hidden)
+        rows.append(row)
+        print(f"K={K}: " + ", ".join(f"{d} {r['rate']:.0f} agent-steps/s" for d, r in row.items() if d != "K"),
+              flush=True)
+    print(f"\nDDPG learning phase, history {args.history}, {args.hidden} hidden units, minibatch 256, one update per "
+          f"agent-step; torch {torch.__version__}; device {device} ({name}); CPU column: one thread, load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    head = f"{'K':>5} {'CPU agent-steps/s':>18}"
+    if on_gpu:
+        head += f" {device + ' agent-steps/s':>20} {'vs CPU':>8}"
+    print(head)
+    for row in rows:
+        line = f"{row['K']:>5} " + (f"{row['cpu']['rate']:>18.0f}" if "cpu" in row else f"{'-':>18}")
+        if on_gpu:
+            ratio = f"{row[device]['rate'] / row['cpu']['rate']:.1f}x" if "cpu" in row else "-"
+            line += f" {row[device]['rate']:>20.0f} {ratio:>8}"
+        print(line)
+    if args.json:
+        args.json.write_text(json.dumps({"device": device, "device_name": name, "history": args.history,
+                                         "hidden": args.hidden, "replay_start": replay_start,
+                                         "load_average": os.getloadavg()[0], "rows": rows}, indent=2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", help="cpu, cuda or cuda:N: our trainer at K = --agents on it beside the CPU "
+                                     "(no SB3)")
+    ap.add_argument("--agents", type=int, nargs="+", default=[20, 60, 240], help="K with --device")
+    ap.add_argument("--history", type=int, default=1, help="with --device: states per window (10: RT variants)")
+    ap.add_argument("--hidden", type=int, default=30, help="with --device: hidden units (100: RT variants)")
+    ap.add_argument("--no-cpu", action="store_true", help="with --device cuda: leave the CPU column out")
+    ap.add_argument("--cpu-agents", type=int, nargs="+", help="with --device cuda: the K of --agents that get a "
+                                                              "CPU figure (default all)")
     ap.add_argument("--quick", action="store_true", help="replay start 1000, fewer timed steps, 1 repeat")
     ap.add_argument("--replay-start", type=int, help="random-policy steps before learning (default 7000; quick 1000)")
     ap.add_argument("--steps", type=int, help="timed agent-steps per agent (default 5000; quick 1500)")
     ap.add_argument("--repeats", type=int, help="interleaved repetitions, the median is reported (default 3; quick 1)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
+    if args.device:
+        prepare_process(1)
+        return device_table(args)
     replay_start = args.replay_start or (1000 if args.quick else 7000)
     steps = args.steps or (1500 if args.quick else 5000)
     repeats = args.repeats or (1 if args.quick else 3)
