@@ -150,4 +150,6 @@ def resolve_device(device: str, key: str = "device", here: bool = True) -> torch
     count = torch.cuda.device_count()
     if dev.index is not None and dev.index >= count:
         raise ConfigError(f"{key}={device}: this machine has {count} CUDA device(s) (cuda:0..cuda:{count - 1})")
-    return torch.device("cuda", dev.index if dev.index is not None else torch.cuda.current_device())
+    # index 0 for a bare "cuda" (what torch means by it): asking torch.cuda.current_device() would
+    # start a CUDA context in a process that only checks, e.g. the reproduce pipeline
+    return torch.device("cuda", dev.index if dev.index is not None else 0)
