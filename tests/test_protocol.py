@@ -38,7 +38,7 @@ def seen_by_every_kind(data, seed, tmp_path, monkeypatch) -> dict[str, dict[str,
     seen: dict[str, dict] = {}
 
     def nets(kind):
-        def record(groups, seeds, cfg, progress=False, writers=None, desc="", holdouts=None):
+        def record(groups, seeds, cfg, progress=False, writers=None, desc="", holdouts=None, device="cpu"):
             seen[kind] = {d: ([p.period for p in g], [p.period for p in h])
                           for d, g, h in zip(["a", "b"], groups, holdouts)}
             raise Seen
@@ -50,7 +50,7 @@ def seen_by_every_kind(data, seed, tmp_path, monkeypatch) -> dict[str, dict[str,
     monkeypatch.setattr(calibrate_ga, "calibrate", lambda periods, cfg, seed, *a, **k: (
         fitted_on.setdefault("idm", []).append([p.period for p in periods]) or (None, [])))
 
-    def pick(runs, holdout, cfg):
+    def pick(runs, holdout, cfg, device="cpu"):
         d = len(seen.setdefault("idm", {}))
         seen["idm"]["ab"[d]] = (fitted_on["idm"][d], [p.period for p in holdout])
         raise Seen
