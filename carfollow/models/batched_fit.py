@@ -15,9 +15,10 @@ log = logging.getLogger(__name__)
 def fit_batched(tasks: list[FitTask], kind: str, train: Callable, checkpoint_state: Callable[[object, int], dict]
                 ) -> list[dict[str, Path]]:
     """Skip fitted drivers, train the rest of every task (tasks that differ in seed: drivers x
-    seeds) as one batch (``train(groups, seeds, cfg, progress, writers, desc, holdouts, device) ->
-    (net, logs)``, on the tasks' device: each driver trains on its calibration periods less the run's selection slice and stops
-    early on the slice), and save model ``m``'s ``checkpoint_state(net, m)``; one dict per task."""
+    seeds) as one batch on the tasks' device (``train(groups, seeds, cfg, progress, writers, desc,
+    holdouts, device) -> (net, logs)``: each driver trains on its calibration periods less the run's
+    selection slice and stops early on the slice), and save model ``m``'s ``checkpoint_state(net,
+    m)`` (as CPU tensors, whatever the device); one dict per task."""
     from torch.utils.tensorboard import SummaryWriter
 
     cfg = tasks[0].model
