@@ -3,8 +3,9 @@
 Each platoon run draws an order of the drivers (seeded), puts them one behind the other behind a
 leader and simulates them together: driver k perceives (with its delay, thresholds and errors,
 :class:`~data_synth.driver.DriverBank`) the car ahead, which is driver k - 1 (the leader for
-k = 1). Every car moves by the package's Eq. 3 step (``carfollow.sim.simulator.advance_speed``
-/ ``advance_gap``, float64), so each follower's recorded spacing is exactly the trapezoid of
+k = 1). The run is the package's own closed loop (``carfollow.sim.chain.simulate_platoon``, the
+one stepping core, float64) with the drivers' law as its policy (:class:`~data_synth.policy.DriverLawPolicy`),
+so every car moves by Eq. 3 and each follower's recorded spacing is exactly the trapezoid of
 its relative speed. Each driver gets one period per run, with the run's ``platoon`` id and its
 ``platoon_position``; the driver ids and parameters are those ``data_synth.generate`` draws for
 the same seed, driver count, aggressive fraction and spread (the drivers are drawn first, from
@@ -31,10 +32,10 @@ import pandas as pd
 import torch
 
 from carfollow.data.dataset import DT, Dataset, Period
-from carfollow.sim.simulator import advance_gap, advance_speed
+from carfollow.sim.chain import Drivers, simulate_platoon
 
-from .driver import DriverBank
 from .generate import GeneratorConfig, draw_drivers
+from .policy import DriverLawPolicy
 
 log = logging.getLogger("data_synth")
 #: Draws of a run (order and leader) before giving up when the synthetic drivers collide.
@@ -68,30 +69,25 @@ def leader_speed(rng: np.random.Generator, steps: int, warmup: int, dt: float = 
 
 def _run(drivers, rng: np.random.Generator, warm: int, n: int):
     """One platoon run: (the drivers in their drawn order, recorded (n, 4, K) v_leader, v_follower,
-    spacing, a_follower)."""
+    spacing, a_follower), simulated by the package's one stepping core (``simulate_platoon``) with
+    the generator's law as the policy (one sample past the record, for the last realised
+    acceleration; the leader's last speed is repeated for it)."""
     K = len(drivers)
     order = rng.permutation(K)
     chain = [drivers[i] for i in order]
     vl = leader_speed(rng, warm + n, warm)
-    bank = DriverBank(chain, rng, DT)
-    v = np.full(K, vl[0])
     gap = np.array([d.s0 + 1.5 * d.theta * vl[0] for d in chain]) + 2.0
-    speed = torch.as_tensor(v)
-    spacing = torch.as_tensor(gap)
-    rel = torch.zeros(K, dtype=torch.float64)
-    bank.reset(gap, v, np.zeros(K))
+    law = DriverLawPolicy(chain, per_vehicle=True, rng=rng)
+    leader = torch.as_tensor(np.append(vl, vl[-1])).unsqueeze(0)
+    roll = simulate_platoon(Drivers.uniform(law, 1, K), leader, torch.full((1, K), float(vl[0]), dtype=torch.float64),
+                            torch.as_tensor(gap).unsqueeze(0), dt=DT)
+    speed, spacing = roll.speed[0], roll.spacing[0]  # (K, warm + n + 1)
     rec = np.empty((n, 4, K))
-    for t in range(warm + n):
-        ahead = np.concatenate([[vl[t]], speed.numpy()[:-1]])
-        acc = bank.step(spacing.numpy(), speed.numpy(), rel.numpy(), rng.standard_normal((2, K)))
-        speed_next = advance_speed(speed, torch.as_tensor(acc), DT)
-        if t >= warm:
-            rec[t - warm, 0], rec[t - warm, 1], rec[t - warm, 2] = ahead, speed.numpy(), spacing.numpy()
-            rec[t - warm, 3] = (speed_next - speed).numpy() / DT  # the realised acceleration
-        if t + 1 < warm + n:
-            lead_next = torch.cat([torch.as_tensor(vl[t + 1:t + 2]), speed_next[:-1]])
-            rel, spacing = advance_gap(rel, spacing, lead_next, speed_next, DT)
-            speed = speed_next
+    rec[:, 0, 0] = vl[warm:]
+    rec[:, 0, 1:] = speed[:-1, warm:warm + n].numpy().T
+    rec[:, 1] = speed[:, warm:warm + n].numpy().T
+    rec[:, 2] = spacing[:, warm:warm + n].numpy().T
+    rec[:, 3] = (speed[:, warm + 1:] - speed[:, warm:warm + n]).numpy().T / DT  # the realised acceleration
     return chain, rec
 
 

@@ -34,24 +34,37 @@ from .driver import DT, DriverBank, DriverParams
 
 
 class DriverLawPolicy:
-    """M drivers' laws (``params[m]`` drives every period of model row ``m``), history 1."""
+    """M drivers' laws (``params[m]`` drives every period of model row ``m``), history 1.
+
+    ``per_vehicle=True``: one model row whose P vehicles are driven by ``params[p]`` each (a
+    platoon of different drivers in one ``act`` call, :mod:`data_synth.platoon`). ``rng``: the
+    generator the law draws its noise from, shared with the caller (the platoons draw their
+    leader and their drivers' noise from one stream); default a fresh one seeded with ``seed``.
+    """
 
     history = 1
 
     def __init__(self, params: list[DriverParams], seed: int = 0, reaction_delay: bool = True,
-                 noise: bool = True, dt: float = DT):
+                 noise: bool = True, dt: float = DT, per_vehicle: bool = False,
+                 rng: np.random.Generator | None = None):
         if not params:
             raise ValueError("DriverLawPolicy needs at least one driver's parameters")
         self.params = [p if noise else replace(p, sigma_gap=0.0, sigma_acc=0.0) for p in params]
         self.seed, self.reaction_delay, self.dt = int(seed), bool(reaction_delay), dt
+        self.per_vehicle, self.rng = bool(per_vehicle), rng
 
     def initial_memory(self, batch_shape: tuple[int, int], like: torch.Tensor) -> dict:
         M, P = batch_shape
-        if M != len(self.params):
-            raise ValueError(f"{len(self.params)} drivers' laws for a rollout of {M} models")
-        lanes = [p for p in self.params for _ in range(P)]  # model-major, as (M, P) flattens
-        return {"bank": DriverBank(lanes, np.random.default_rng(self.seed), self.dt, self.reaction_delay),
-                "started": False}
+        if self.per_vehicle:
+            if (M, P) != (1, len(self.params)):
+                raise ValueError(f"{len(self.params)} drivers' laws, one per vehicle, for a rollout of {M} x {P}")
+            lanes = list(self.params)
+        else:
+            if M != len(self.params):
+                raise ValueError(f"{len(self.params)} drivers' laws for a rollout of {M} models")
+            lanes = [p for p in self.params for _ in range(P)]  # model-major, as (M, P) flattens
+        rng = self.rng if self.rng is not None else np.random.default_rng(self.seed)
+        return {"bank": DriverBank(lanes, rng, self.dt, self.reaction_delay), "started": False}
 
     def act(self, states: torch.Tensor, memory: dict) -> tuple[torch.Tensor, dict]:
         M, P = states.shape[:2]

@@ -24,10 +24,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tqdm.auto import tqdm
 
 from ..data.dataset import DT
-from .simulator import Policy, advance_gap, advance_speed, collisions
+from .simulator import Group, Policy, step_vehicles
 
 
 @dataclass
@@ -101,16 +100,6 @@ class Drivers:
             valid = torch.stack([torch.arange(width) < len(cells[k]) for k in keys])
             out.append(Group(stacked, table, None if bool(valid.all()) else valid))
         return out
-
-
-@dataclass
-class Group:
-    """One ``act`` call per step: ``policy`` (M models) on the vehicles ``cells`` ``(M, P)`` (flat
-    ``B * N`` indices; None: all vehicles, M = 1); ``valid`` marks the real cells of a padded table."""
-
-    policy: Policy
-    cells: torch.Tensor | None
-    valid: torch.Tensor | None
 
 
 @dataclass
@@ -188,10 +177,9 @@ def simulate_ring(drivers: Drivers, length: torch.Tensor | float, speed0: torch.
 
 def _roll(drivers: Drivers, speed0: torch.Tensor, spacing0: torch.Tensor, T: int, leader=None, ring_length=None,
           mask=None, vehicle_length: float = 5.0, dt: float = DT, progress: bool = False, desc: str = "") -> ChainRollout:
-    """The closed-loop time loop, without autograd, storage laid out like the open-loop
-    preallocated path (``simulator._simulate_preallocated``): one time-major buffer
-    ``(H - 1 + T, 3, B, N)`` whose first H rows repeat the initial state, each policy's window a
-    view (or, for a policy driving only some vehicles, a gather) of its last rows."""
+    """A platoon or a ring as the one stepping core sees it (:func:`~carfollow.sim.simulator.step_vehicles`):
+    the ``B * N`` vehicles as one row of cells, vehicle i behind vehicle i - 1 of its platoon /
+    ring, and vehicle 0 behind the replayed leader (a platoon) or vehicle N - 1 (a ring)."""
     B, N = speed0.shape
     if drivers.shape != (B, N):
         raise ValueError(f"drivers are {drivers.shape} but the initial state is {(B, N)}")
@@ -199,73 +187,19 @@ def _roll(drivers: Drivers, speed0: torch.Tensor, spacing0: torch.Tensor, T: int
         raise ValueError(f"spacing0 must be {(B, N)}, got {tuple(spacing0.shape)}")
     if T < 1:
         raise ValueError(f"need at least one step, got {T}")
-    groups = drivers.groups()
-    H = max(int(g.policy.history) for g in groups)
-    C = B * N
-    with torch.no_grad():
-        speed = speed0.clone()
-        states = speed.new_empty((H - 1 + T, 3, B, N))
-        flat = states.view(H - 1 + T, 3, C)
-        lead = speed.new_empty((B, N))
-        if leader is not None:
-            leader_tm = leader.to(speed.dtype).t().contiguous()  # (T, B)
-            lead[:, 0] = leader_tm[0]
-        else:
-            lead[:, 0] = speed0[:, -1]
-        lead[:, 1:] = speed0[:, :-1]
-        rel = lead - speed
-        states[:H] = torch.stack([speed, rel, spacing0.to(speed.dtype)])
-        accs = speed.new_empty((T, B, N))
-        accs[T - 1] = 0.0
-        acc_flat = speed.new_empty(C)
-        memories = [g.policy.initial_memory((1, C) if g.cells is None else tuple(g.cells.shape), speed) for g in groups]
-        targets = [None if g.cells is None else (g.cells.reshape(-1), g.cells[g.valid] if g.valid is not None else
-                                                 g.cells.reshape(-1)) for g in groups]
-        whole = groups[0].cells is None
-        # Views made once (each indexing op costs about as much as an elementwise op on a few
-        # thousand vehicles): every row's three state channels, each group's window source
-        # ``(1, C, H - 1 + T, 3)``, the leader-speed rows, the acceleration rows.
-        rows = [r.unbind(0) for r in states.unbind(0)]
-        sources = [flat.permute(2, 0, 1).unsqueeze(0) if g.cells is None else None for g in groups]
-        acc_rows = accs.unbind(0)
-        # the car ahead of each vehicle: vehicle i - 1, and for vehicle 0 the leader (its speed copied
-        # in after the gather) or, on a ring, vehicle N - 1
-        ahead = torch.arange(-1, N - 1) % N
-        lead_head = lead[:, 0]
-        leader_rows = leader_tm.unbind(0) if leader is not None else None
-        bar = tqdm(total=T - 1, desc=desc, unit="step", disable=not progress, leave=False, mininterval=1.0)
-        for t in range(T - 1):
-            row = t + H - 1
-            for g, group in enumerate(groups):
-                h = int(group.policy.history)
-                if whole:
-                    acc, memories[g] = group.policy.act(sources[g][:, :, row + 1 - h:row + 1], memories[g])
-                    acc_flat = acc[0]
-                    continue
-                gather, scatter = targets[g]
-                M, P = group.cells.shape
-                window = flat[row + 1 - h:row + 1][..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
-                acc, memories[g] = group.policy.act(window, memories[g])
-                acc_flat[scatter] = acc.reshape(-1) if group.valid is None else acc[group.valid]
-            acc = acc_flat.reshape(B, N)
-            now, nxt = rows[row], rows[row + 1]
-            speed_next = advance_speed(now[0], acc, dt, out=nxt[0])
-            torch.index_select(speed_next, 1, ahead, out=lead)
-            if leader_rows is not None:
-                lead_head.copy_(leader_rows[t + 1])
-            advance_gap(now[1], now[2], lead, speed_next, dt, out=(nxt[1], nxt[2]))
-            acc_rows[t].copy_(acc)
-            if progress and t % 100 == 99:
-                bar.update(100)
-        bar.close()
-        traj = states[H - 1:].permute(1, 2, 3, 0)  # (3, B, N, T)
-        real = torch.ones(B, T, dtype=torch.bool) if mask is None else torch.as_tensor(mask, dtype=torch.bool)
-        if real.shape != (B, T):
-            raise ValueError(f"mask must be {(B, T)}, got {tuple(real.shape)}")
-        collided, first = collisions(traj[2], real.unsqueeze(1))
-    return ChainRollout(traj[0], traj[1], traj[2], accs.permute(1, 2, 0), mask=real, collided=collided,
-                        collision_step=first, vehicle_length=float(vehicle_length), dt=float(dt),
-                        leader_speed=None if leader is None else leader, ring_length=ring_length)
+    real = torch.ones(B, T, dtype=torch.bool) if mask is None else torch.as_tensor(mask, dtype=torch.bool)
+    if real.shape != (B, T):
+        raise ValueError(f"mask must be {(B, T)}, got {tuple(real.shape)}")
+    ahead = torch.arange(-1, N - 1) % N + N * torch.arange(B).unsqueeze(1)  # (B, N) flat indices
+    if leader is not None:
+        ahead[:, 0] = -1
+    cells = None if mask is None else real.to(speed0.device).unsqueeze(1).expand(B, N, T).reshape(1, B * N, T)
+    core = step_vehicles(drivers.groups(), speed0.reshape(1, B * N), spacing0.reshape(1, B * N), T,
+                         ahead=ahead.reshape(-1), leader=leader, mask=cells, dt=dt, progress=progress, desc=desc)
+    speed, rel, spacing, acc = (x.view(B, N, T) for x in core[:4])
+    return ChainRollout(speed, rel, spacing, acc, mask=real, collided=core.collided.view(B, N),
+                        collision_step=core.collision_step.view(B, N), vehicle_length=float(vehicle_length),
+                        dt=float(dt), leader_speed=None if leader is None else leader, ring_length=ring_length)
 
 
 def equilibrium_gap(policy: Policy, speed: float | torch.Tensor, lo: float = 0.5, hi: float = 200.0,

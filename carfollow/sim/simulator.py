@@ -17,8 +17,9 @@ same code runs on CPU or GPU and gradients can flow through it (the RNN baseline
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import torch
 
@@ -40,7 +41,7 @@ class Policy(Protocol):
 
     Optional: ``models_innermost = True`` asks the simulator to store states with the models as
     the innermost dimension (faster for elementwise policies with per-model parameters; the
-    values are the same, see ``_simulate_preallocated``).
+    values are the same, see :func:`step_vehicles`).
     """
 
     history: int
@@ -173,72 +174,183 @@ def _simulate_autograd(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
 
 
 def _simulate_preallocated(policy: Policy, obs: PeriodBatch, dt: float) -> Rollout:
-    """The same rollout without autograd, 2-3x faster (a GA evaluates ~10^3 populations).
+    """The same rollout without autograd, 2-3x faster (a GA evaluates ~10^3 populations): the
+    core, :func:`step_vehicles`, with every vehicle behind its own replayed leader (a platoon of
+    one). The trajectories are views of the core's buffer: same values and shapes as the autograd
+    path, but not contiguous (use ``reshape``, not ``view``)."""
+    core = step_vehicles([Group(policy, None, None)], obs.v_follower[..., 0], obs.spacing[..., 0],
+                         obs.v_leader.shape[-1], leader=obs.v_leader, mask=obs.mask, dt=dt,
+                         models_innermost=bool(getattr(policy, "models_innermost", False)))
+    return Rollout(core.speed, core.rel_speed, core.spacing, core.acceleration, observed=obs,
+                   collided=core.collided, collision_step=core.collision_step)
 
-    States live in one time-major buffer ``(H - 1 + T, 3, M, P)`` whose first ``H`` rows hold the
-    initial state (the repeated first window). Each step writes one contiguous row, and the
-    policy's window is a zero-copy view of the last ``H`` rows, so there is no per-step
-    stacking and no final strided copy. The returned trajectories are ``(M, P, T)`` views of
-    that buffer: same values and shapes as the autograd path, but not contiguous (use
-    ``reshape``, not ``view``).
 
-    A policy whose ``models_innermost`` attribute is true (the IDM) gets a buffer with the models
-    as its innermost dimension, ``(H - 1 + T, 3, P, M)`` seen through ``(..., M, P)`` views: its
+@dataclass
+class Group:
+    """One ``act`` call per step of :func:`step_vehicles`: ``policy`` (M models) on the vehicles
+    ``cells`` ``(M, P)`` (flat indices into the ``(R, C)`` grid; None: the whole grid, seen as
+    ``M, P = R, C``); ``valid`` marks the real cells of a padded table."""
+
+    policy: Policy
+    cells: torch.Tensor | None
+    valid: torch.Tensor | None
+
+
+class Stepped(NamedTuple):
+    """What :func:`step_vehicles` returns: trajectories ``(R, C, T)`` (views of its buffer) and the
+    collision accounting ``(R, C)``."""
+
+    speed: torch.Tensor
+    rel_speed: torch.Tensor
+    spacing: torch.Tensor
+    acceleration: torch.Tensor  # the action applied at each step (0 at the last step)
+    collided: torch.Tensor  # bool: spacing <= 0 on a real sample
+    collision_step: torch.Tensor  # long: first such step, -1 if none
+
+
+def step_vehicles(groups: Sequence[Group], speed0: torch.Tensor, spacing0: torch.Tensor, steps: int, *,
+                  ahead: torch.Tensor | None = None, leader: torch.Tensor | None = None,
+                  mask: torch.Tensor | None = None, dt: float = DT, models_innermost: bool = False,
+                  progress: bool = False, desc: str = "") -> Stepped:
+    """The stepping core of every rollout without autograd: a grid of ``(R, C)`` vehicles, each
+    behind what it names as ahead, moved ``steps - 1`` times by Eq. 3 (:func:`advance_speed`, then
+    the speeds ahead, then :func:`advance_gap`).
+
+    ``ahead`` ``(R * C,)`` long: the flat index of the simulated vehicle each vehicle follows, or
+    -1 where it follows a replayed leader; None: every vehicle follows its replayed leader (the
+    open loop: :func:`simulate` is this with M x P vehicles). ``leader``: the replayed speeds,
+    batch-major: ``(R, C, T)`` (rows may be stride-0 expansions: periods shared by all models)
+    when ``ahead`` is None, else ``(K, T)`` for the K vehicles with ``ahead == -1`` in flat order
+    (a platoon's leaders; a ring has none). ``mask`` ``(R, C, T)`` bool: the real samples (None:
+    all), the only ones counted as collisions. Each vehicle starts from ``speed0``/``spacing0``
+    ``(R, C)`` and the speed ahead at t = 0.
+
+    ``groups``: the ``act`` calls of one step (:meth:`carfollow.sim.chain.Drivers.groups`; the
+    open loop's one policy is ``[Group(policy, None, None)]``). States live in one time-major
+    buffer ``(H - 1 + T, 3, R, C)`` whose first H rows repeat the initial state (the first window,
+    docs/deviations.md), H the longest history of the groups; each step writes one row, and a
+    group's window is a zero-copy view of its last rows (or, for a policy driving only some
+    vehicles, a gather), so there is no per-step stacking and no final strided copy.
+
+    ``models_innermost`` (what :func:`simulate` passes for a policy with that attribute, the IDM):
+    the buffer's memory holds the grid as ``(C, R)``, seen through ``(..., R, C)`` views. Its
     per-model parameters are ``(M, 1)`` columns, and with P innermost every elementwise op
     broadcast such a column over rows of only P (say 14) elements, which vectorises badly; with M
     innermost a GA generation (M = 900, P = 14-32) ran 1.3x faster. Networks, which gather each
     window into ``(M, P, features)`` rows, are ~20% faster with P innermost, the default. The
-    values are the same either way (elementwise ops, same order).
+    values are the same either way (elementwise ops, same order). Only for one whole-grid group.
     """
-    M, P, T = obs.v_leader.shape
-    H = policy.history
-    speed = obs.v_follower[..., 0]
-    spacing = obs.spacing[..., 0]
-    rel = obs.v_leader[..., 0] - speed
-    models_inner = bool(getattr(policy, "models_innermost", False))
+    R, C = speed0.shape
+    T = int(steps)
+    if T < 1:
+        raise ValueError(f"need at least one step, got {T}")
+    whole = len(groups) == 1 and groups[0].cells is None
+    if models_innermost and not (whole and ahead is None):
+        raise ValueError("models_innermost needs one policy driving the whole grid, every vehicle behind a replayed leader")
+    H = max(int(g.policy.history) for g in groups)
+    dtype, device = speed0.dtype, speed0.device
 
-    def buffer(*lead: int) -> torch.Tensor:  # (*lead, M, P) in the chosen memory order
-        if models_inner:
-            return speed.new_empty((*lead, P, M)).transpose(-1, -2)
-        return speed.new_empty((*lead, M, P))
+    def buffer(*lead: int) -> torch.Tensor:  # (*lead, R, C) in the chosen memory order
+        if models_innermost:
+            return speed0.new_empty((*lead, C, R)).transpose(-1, -2)
+        return speed0.new_empty((*lead, R, C))
 
-    def time_major(x: torch.Tensor) -> torch.Tensor:  # per-model (M, P, T) data -> (T, M, P), same order
-        return x.permute(2, 1, 0).contiguous().transpose(1, 2) if models_inner else x.permute(2, 0, 1).contiguous()
+    def time_major(x: torch.Tensor) -> torch.Tensor:  # (R, C, T) -> (T, R, C), the buffer's order
+        if x.dim() == 3 and x.stride(0) == 0:  # shared by every row: stays (T, 1, C) and broadcasts
+            return x[0].t().unsqueeze(1).contiguous()
+        return x.permute(2, 1, 0).contiguous().transpose(1, 2) if models_innermost else x.permute(2, 0, 1).contiguous()
 
-    states = buffer(H - 1 + T, 3)
-    states[:H] = torch.stack([speed, rel, spacing])
-    accs = buffer(T)
-    accs[T - 1] = 0.0
-    # Leader speeds time-major; periods shared by all models stay (T, P) and broadcast.
-    shared = obs.v_leader.stride(0) == 0
-    leader = obs.v_leader[0].t().contiguous() if shared else time_major(obs.v_leader)
-    # Collisions: a running minimum of the spacing over real samples (two small ops a step);
-    # the first collision step is looked up afterwards, only for the periods that collided.
-    mask = obs.mask[0].t().unsqueeze(1).contiguous() if shared else time_major(obs.mask)
-    padded = not bool(mask.all())
-    lowest = buffer()
-    lowest.copy_(torch.where(mask[0], spacing, torch.inf) if padded else spacing)
-    memory = policy.initial_memory((M, P), speed)
-    for t in range(T - 1):
-        window = states[t:t + H].permute(2, 3, 0, 1)
-        acc, memory = policy.act(window, memory)
-        speed, rel, spacing = kinematic_step(speed, rel, spacing, leader[t + 1], acc, dt, out=states[t + H].unbind(0))
-        accs[t] = acc
-        torch.minimum(lowest, torch.where(mask[t + 1], spacing, torch.inf) if padded else spacing, out=lowest)
-    # minimum propagates NaN: a period whose spacing went NaN is checked sample by sample below,
-    # so that a collision before the NaN still counts and the NaN itself does not (autograd path).
-    collided = lowest <= 0
-    first = torch.full_like(collided, -1, dtype=torch.long)
-    suspect = collided | torch.isnan(lowest)
-    if suspect.any():
-        m_idx, p_idx = suspect.nonzero(as_tuple=True)
-        hit = (states[H - 1:, 2, m_idx, p_idx] <= 0) & mask.expand(T, M, P)[:, m_idx, p_idx]
-        hit_any = hit.any(dim=0)
-        collided[m_idx, p_idx] = hit_any
-        first[m_idx, p_idx] = torch.where(hit_any, hit.to(torch.uint8).argmax(dim=0), -1)
-    traj = states[H - 1:].permute(1, 2, 3, 0)  # (3, M, P, T)
-    return Rollout(traj[0], traj[1], traj[2], accs.permute(1, 2, 0), observed=obs, collided=collided,
-                   collision_step=first)
+    with torch.no_grad():
+        if ahead is None:
+            leader_tm = time_major(leader.to(dtype=dtype, device=device))
+            lead = leader_tm[0]
+        else:
+            ahead = ahead.to(device)
+            heads = (ahead < 0).nonzero(as_tuple=True)[0]
+            source = ahead.clamp_min(0)
+            lead = speed0.reshape(-1)[source]
+            if len(heads):
+                leader_tm = leader.to(dtype=dtype, device=device).t().contiguous()  # (T, K)
+                lead[heads] = leader_tm[0]
+            lead = lead.view(R, C)
+        spacing = spacing0.to(dtype)
+        states = buffer(H - 1 + T, 3)
+        states[:H] = torch.stack([speed0, lead - speed0, spacing])
+        accs = buffer(T)
+        accs[T - 1] = 0.0
+        # Collisions: a running minimum of the spacing over real samples (one or two small ops a
+        # step); the first collision step is looked up afterwards, only for the vehicles that collided.
+        mask_tm = None if mask is None else time_major(mask.to(device))
+        padded = mask_tm is not None and not bool(mask_tm.all())
+        lowest = buffer()
+        lowest.copy_(torch.where(mask_tm[0], spacing, torch.inf) if padded else spacing)
+        memories = [g.policy.initial_memory((R, C) if g.cells is None else tuple(g.cells.shape), speed0)
+                    for g in groups]
+        if not models_innermost:
+            flat = states.view(H - 1 + T, 3, R * C)
+        if not whole:
+            acc_flat = speed0.new_empty(R * C)
+            cells = [(g.cells.to(device), g.cells.reshape(-1).to(device),
+                      (g.cells[g.valid] if g.valid is not None else g.cells.reshape(-1)).to(device)) for g in groups]
+        # Views made once (each indexing op costs about as much as an elementwise op on a few
+        # thousand vehicles): every row's three state channels, the window source ``(R, C, H - 1 + T, 3)``,
+        # the leader-speed and acceleration rows.
+        rows = [r.unbind(0) for r in states.unbind(0)]
+        window_source = states.permute(2, 3, 0, 1)
+        acc_rows = accs.unbind(0)
+        leader_rows = leader_tm.unbind(0) if ahead is None or len(heads) else None
+        if ahead is not None:
+            lead_flat = lead.view(-1)
+            speed_rows = flat[:, 0].unbind(0)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=T - 1, desc=desc, unit="step", leave=False, mininterval=1.0)
+        for t in range(T - 1):
+            row = t + H - 1
+            if whole:
+                group = groups[0]
+                acc, memories[0] = group.policy.act(window_source[:, :, row + 1 - H:row + 1], memories[0])
+            else:
+                for g, group in enumerate(groups):
+                    h = int(group.policy.history)
+                    table, gather, scatter = cells[g]
+                    M, P = table.shape
+                    window = flat[row + 1 - h:row + 1][..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
+                    acc, memories[g] = group.policy.act(window, memories[g])
+                    acc_flat[scatter] = acc.reshape(-1) if group.valid is None else acc[group.valid.to(device)]
+                acc = acc_flat.view(R, C)
+            now, nxt = rows[row], rows[row + 1]
+            speed_next = advance_speed(now[0], acc, dt, out=nxt[0])
+            if ahead is None:
+                lead = leader_rows[t + 1]
+            else:
+                torch.index_select(speed_rows[row + 1], 0, source, out=lead_flat)
+                if leader_rows is not None:
+                    lead_flat.index_copy_(0, heads, leader_rows[t + 1])
+            spacing = advance_gap(now[1], now[2], lead, speed_next, dt, out=(nxt[1], nxt[2]))[1]
+            acc_rows[t].copy_(acc)
+            torch.minimum(lowest, torch.where(mask_tm[t + 1], spacing, torch.inf) if padded else spacing, out=lowest)
+            if bar is not None and t % 100 == 99:
+                bar.update(100)
+        if bar is not None:
+            bar.close()
+        # minimum propagates NaN: a vehicle whose spacing went NaN is checked sample by sample below,
+        # so that a collision before the NaN still counts and the NaN itself does not (autograd path).
+        collided = lowest <= 0
+        first = torch.full_like(collided, -1, dtype=torch.long)
+        suspect = collided | torch.isnan(lowest)
+        if suspect.any():
+            r_idx, c_idx = suspect.nonzero(as_tuple=True)
+            hit = states[H - 1:, 2, r_idx, c_idx] <= 0
+            if mask_tm is not None:
+                hit &= mask_tm.expand(T, R, C)[:, r_idx, c_idx]
+            hit_any = hit.any(dim=0)
+            collided[r_idx, c_idx] = hit_any
+            first[r_idx, c_idx] = torch.where(hit_any, hit.to(torch.uint8).argmax(dim=0), -1)
+    traj = states[H - 1:].permute(1, 2, 3, 0)  # (3, R, C, T)
+    return Stepped(traj[0], traj[1], traj[2], accs.permute(1, 2, 0), collided, first)
 
 
 def _rollout(speed, rel_speed, spacing, acceleration, obs: PeriodBatch) -> Rollout:
