@@ -23,13 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from ..data.dataset import Period, forward_difference
-from ..progress import RateLog
 from ..runtime import check_fits_memory
-from .batched_fit import fit_batched
-from .nets import BatchedMLP, KeepBest, generators, scale_states
+from .batched_fit import LossNames, fit_batched, train_epochs
+from .nets import BatchedMLP, generators, scale_states
 from .registry import FitTask, ModelKind, register
 
 log = logging.getLogger(__name__)
@@ -172,20 +170,8 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     B = cfg.batch_size
     steps_per_epoch = [math.ceil(len(x) / B) for x in train_x]
-    total = max(s * cfg.epochs for s in steps_per_epoch)
-    stopper = KeepBest(M, cfg.patience, cfg.epochs)
-    done = stopper.done
-    epoch = [0] * M
-    running = torch.zeros(M, device=dev)
-    logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_mse": math.nan, "train_mse": math.nan} for _ in range(M)]
-    bar = tqdm(total=total, desc=desc, unit="step", disable=not progress, leave=False)
-    tick = RateLog(log, f"{desc}: {M} network(s)", total, "updates", upper_bound=True)  # early stopping ends it sooner
 
-    def where() -> str:
-        return f"{max(epoch)} epoch(s) done, {sum(done)}/{M} stopped early or finished"
-
-    step = 0
-    while not all(done) and step < total:
+    def update() -> torch.Tensor:
         idx = torch.stack([s.take(B) for s in streams]).to(dev)  # (M, B)
         xb = torch.gather(X, 1, idx[..., None, None].expand(M, B, H, 3))
         yb = torch.gather(Y, 1, idx)
@@ -193,30 +179,14 @@ def train_nets(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: NN
         opt.zero_grad(set_to_none=True)
         per_model.sum().backward()  # a sum: each model's gradient is its own loss's
         opt.step()
-        running += per_model.detach()
-        step += 1
-        bar.update(1)
-        tick(step, where)
-        ends = [m for m in range(M) if not done[m] and step % steps_per_epoch[m] == 0]
-        if not ends:
-            continue
-        with torch.no_grad():
-            hold = ((policy.predict(HX) - HY) ** 2 * hmask_f).sum(dim=1) / n_hold.clamp_min(1)
-        for m in ends:
-            epoch[m] += 1
-            train_mse = float(running[m]) / steps_per_epoch[m]
-            running[m] = 0.0
-            logs[m].update(epochs=epoch[m], train_mse=train_mse)
-            if writers is not None:
-                writers[m].add_scalar("train/acceleration_mse", train_mse, epoch[m])
-            h = float(hold[m]) if n_hold[m] > 0 else None
-            if h is not None and writers is not None:
-                writers[m].add_scalar("holdout/acceleration_mse", h, epoch[m])
-            if stopper.update(net, m, epoch[m], h):
-                logs[m].update(best_epoch=epoch[m], **({} if h is None else {"best_holdout_mse": h}))
-        bar.set_postfix(epoch=max(epoch), done=f"{sum(done)}/{M}", refresh=False)
-    bar.close()
-    stopper.restore(net)
+        return per_model
+
+    def holdout() -> dict[str, torch.Tensor]:
+        return {"holdout/acceleration_mse": ((policy.predict(HX) - HY) ** 2 * hmask_f).sum(dim=1) / n_hold.clamp_min(1)}
+
+    logs = train_epochs(net, steps_per_epoch, cfg.epochs, cfg.patience, update, holdout, [bool(n > 0) for n in n_hold],
+                        LossNames("mse", "train/acceleration_mse"), writers, desc, progress, unit="step",
+                        what="network(s)", logger=log)
     return net, logs
 
 

@@ -25,14 +25,12 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from ..data.dataset import Period, PeriodBatch
-from ..progress import RateLog
 from ..sim.metrics import masked_mse, pooled_rmspe
 from ..sim.simulator import simulate
-from .batched_fit import fit_batched
-from .nets import BatchedLinear, KeepBest, generators, scale_states
+from .batched_fit import LossNames, fit_batched, train_epochs
+from .nets import BatchedLinear, generators, scale_states
 from .nna import IndexStream
 from .registry import FitTask, ModelKind, register
 
@@ -179,22 +177,9 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
     # One minibatch size for all (a tensor shape): a driver with fewer periods repeats some in a batch.
     k = cfg.batch_periods or max(len(g) for g in fit_groups)
     steps_per_epoch = [math.ceil(len(g) / k) for g in fit_groups]
-    total = max(s * cfg.epochs for s in steps_per_epoch)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    stopper = KeepBest(M, cfg.patience, cfg.epochs)
-    done = stopper.done
-    epoch = [0] * M
-    running = torch.zeros(M, device=dev)
-    logs = [{"epochs": 0, "best_epoch": 0, "best_holdout_loss": math.nan, "train_loss": math.nan}
-            for _ in range(M)]
-    bar = tqdm(total=total, desc=desc, unit="update", disable=not progress, leave=False)
-    tick = RateLog(log, f"{desc}: {M} RNN(s)", total, "updates", upper_bound=True)  # early stopping ends it sooner
 
-    def where() -> str:
-        return f"{max(epoch)} epoch(s) done, {sum(done)}/{M} stopped early or finished"
-
-    step = 0
-    while not all(done) and step < total:
+    def update() -> torch.Tensor:
         idx = torch.stack([s.take(k) for s in streams]).to(dev)
         roll = simulate(policy, select_rows(train, idx), n_models=M, grad=True)
         per_model = spacing_loss(roll, cfg.min_spacing_obs)
@@ -202,34 +187,16 @@ def train_rnns(groups: Sequence[Sequence[Period]], seeds: Sequence[int], cfg: RN
         per_model.sum().backward()
         clip_per_model(list(net.parameters()), cfg.grad_clip)
         opt.step()
-        running += per_model.detach()
-        step += 1
-        bar.update(1)
-        tick(step, where)
-        ends = [m for m in range(M) if not done[m] and step % steps_per_epoch[m] == 0]
-        if not ends:
-            continue
-        with torch.no_grad():
-            hroll = simulate(policy, hold, n_models=M)
-            hloss = spacing_loss(hroll, cfg.min_spacing_obs)
-            hrmspe = pooled_rmspe(hroll.spacing, hroll.observed.spacing, hroll.mask)
-        for m in ends:
-            epoch[m] += 1
-            train_loss = float(running[m]) / steps_per_epoch[m]
-            running[m] = 0.0
-            logs[m].update(epochs=epoch[m], train_loss=train_loss)
-            if writers is not None:
-                writers[m].add_scalar("train/spacing_loss_C3", train_loss, epoch[m])
-            h = float(hloss[m]) if has_hold[m] else None
-            if h is not None and writers is not None:
-                writers[m].add_scalar("holdout/spacing_loss_C3", h, epoch[m])
-                writers[m].add_scalar("holdout/spacing_rmspe", float(hrmspe[m]), epoch[m])
-            if stopper.update(net, m, epoch[m], h):
-                logs[m].update(best_epoch=epoch[m], **({} if h is None else {"best_holdout_loss": h}))
-        bar.set_postfix(epoch=max(epoch), loss=f"{float(per_model.detach().mean()):.4f}", done=f"{sum(done)}/{M}",
-                        refresh=False)
-    bar.close()
-    stopper.restore(net)
+        return per_model
+
+    def holdout() -> dict[str, torch.Tensor]:
+        hroll = simulate(policy, hold, n_models=M)
+        return {"holdout/spacing_loss_C3": spacing_loss(hroll, cfg.min_spacing_obs),
+                "holdout/spacing_rmspe": pooled_rmspe(hroll.spacing, hroll.observed.spacing, hroll.mask)}
+
+    logs = train_epochs(net, steps_per_epoch, cfg.epochs, cfg.patience, update, holdout, has_hold,
+                        LossNames("loss", "train/spacing_loss_C3"), writers, desc, progress, unit="update",
+                        what="RNN(s)", logger=log, show_loss=True)
     return net, logs
 
 
