@@ -3,11 +3,10 @@
 A *platoon* is N simulated vehicles behind a leader whose speed is replayed (observed, or one of
 the synthetic profiles of :mod:`carfollow.sim.leaders`): vehicle 1 follows the leader, vehicle
 i follows the *simulated* vehicle i - 1. A *ring* is N simulated vehicles on a circuit of length
-L: vehicle 0 follows vehicle N - 1. Both are batched over B platoons / rings, and both move every
-vehicle by the paper's Eq. 3 through the open-loop simulator's own step functions
-(:func:`~carfollow.sim.simulator.advance_speed`, :func:`~carfollow.sim.simulator.advance_gap`,
-the two halves of :func:`~carfollow.sim.simulator.kinematic_step`), with the same collision
-accounting (:func:`~carfollow.sim.simulator.collisions`). A platoon of one vehicle is exactly
+L: vehicle 0 follows vehicle N - 1. Both are batched over B platoons / rings, and both are one call
+of the open-loop simulator's own stepping core, :func:`~carfollow.sim.simulator.step_vehicles`
+(each vehicle names the vehicle ahead, or the replayed leader), so they move every vehicle by the
+paper's Eq. 3 with the same collision accounting. A platoon of one vehicle is exactly
 :func:`~carfollow.sim.simulator.simulate` (tested bit for bit for every model kind).
 
 Conventions (docs/traffic.md): the state of every vehicle is the package's ``(speed, rel_speed,
