@@ -139,3 +139,13 @@ def test_data_synth_platoon_run_is_the_loop_it_replaced():
         assert [d.driver for d in chain_a] == [d.driver for d in chain_b]
         assert np.array_equal(rec_a, rec_b)
     assert rng_a.random() == rng_b.random()
+
+
+def test_core_refuses_a_leader_that_does_not_fit_what_the_vehicles_name():
+    idm = IDMPolicy(IDM)
+    speed0 = torch.full((1, 3), 10.0, dtype=torch.float64)
+    with pytest.raises(ValueError, match="2 vehicle"):
+        step_vehicles([Group(idm, None, None)], speed0, speed0 + 10, 20, ahead=torch.tensor([-1, 0, -1]),
+                      leader=torch.full((1, 20), 10.0, dtype=torch.float64))
+    with pytest.raises(ValueError, match="ahead must name"):
+        step_vehicles([Group(idm, None, None)], speed0, speed0 + 10, 20, ahead=torch.tensor([-1, 0]))

@@ -247,6 +247,13 @@ def step_vehicles(groups: Sequence[Group], speed0: torch.Tensor, spacing0: torch
     whole = len(groups) == 1 and groups[0].cells is None
     if models_innermost and not (whole and ahead is None):
         raise ValueError("models_innermost needs one policy driving the whole grid, every vehicle behind a replayed leader")
+    if ahead is not None and tuple(ahead.shape) != (R * C,):
+        raise ValueError(f"ahead must name one vehicle or -1 for each of the {R * C} vehicles, got {tuple(ahead.shape)}")
+    replayed = R * C if ahead is None else int((ahead < 0).sum())
+    if replayed and (leader is None or leader.shape[-1] != T or (ahead is not None and leader.shape[0] != replayed)):
+        raise ValueError(f"{replayed} vehicle(s) follow a replayed leader: leader must be "
+                         f"{'(R, C, T)' if ahead is None else (replayed, T)}, got "
+                         f"{None if leader is None else tuple(leader.shape)}")
     H = max(int(g.policy.history) for g in groups)
     dtype, device = speed0.dtype, speed0.device
 
@@ -290,8 +297,8 @@ def step_vehicles(groups: Sequence[Group], speed0: torch.Tensor, spacing0: torch
             flat = states.view(H - 1 + T, 3, R * C)
         if not whole:
             acc_flat = speed0.new_empty(R * C)
-            cells = [(g.cells.to(device), g.cells.reshape(-1).to(device),
-                      (g.cells[g.valid] if g.valid is not None else g.cells.reshape(-1)).to(device)) for g in groups]
+            cells = [(g.cells.reshape(-1).to(device), (g.cells[g.valid] if g.valid is not None else g.cells.reshape(-1)).to(device),
+                      None if g.valid is None else g.valid.to(device)) for g in groups]
         # Views made once (each indexing op costs about as much as an elementwise op on a few
         # thousand vehicles): every row's three state channels, the window source ``(R, C, H - 1 + T, 3)``,
         # the leader-speed and acceleration rows.
@@ -315,11 +322,11 @@ def step_vehicles(groups: Sequence[Group], speed0: torch.Tensor, spacing0: torch
             else:
                 for g, group in enumerate(groups):
                     h = int(group.policy.history)
-                    table, gather, scatter = cells[g]
-                    M, P = table.shape
+                    gather, scatter, valid = cells[g]
+                    M, P = group.cells.shape
                     window = flat[row + 1 - h:row + 1][..., gather].view(h, 3, M, P).permute(2, 3, 0, 1)
                     acc, memories[g] = group.policy.act(window, memories[g])
-                    acc_flat[scatter] = acc.reshape(-1) if group.valid is None else acc[group.valid.to(device)]
+                    acc_flat[scatter] = acc.reshape(-1) if valid is None else acc[valid]
                 acc = acc_flat.view(R, C)
             now, nxt = rows[row], rows[row + 1]
             speed_next = advance_speed(now[0], acc, dt, out=nxt[0])
