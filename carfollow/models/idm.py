@@ -103,7 +103,7 @@ class IDMPolicy:
     """
 
     history = 1
-    models_innermost = True  # per-model (M, 1) parameter columns: see simulator._simulate_preallocated
+    models_innermost = True  # per-model (M, 1) parameter columns: see simulator.step_vehicles
 
     def __init__(self, params: torch.Tensor, min_spacing: float = 0.1, max_deceleration: float = 9.0):
         params = torch.as_tensor(params)
