@@ -12,7 +12,7 @@ from carfollow.models.checkpoint import save_checkpoint
 from carfollow.report import uncertainty as U
 from carfollow.report.writer import conclusions, headline_md, paired_md
 
-from .test_data import consistent_period
+from .helpers import consistent_period
 
 DRIVERS = [f"D{i}" for i in range(8)]
 

@@ -8,18 +8,10 @@ import pytest
 from carfollow.data import DataError, Dataset, DataWarning, Period, ValidationOptions, load_dataset
 from carfollow.data.source import trim
 
+from .helpers import consistent_period
+
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_ngsim = pytest.mark.skipif(not (SHARED / "ngsim_i80" / "manifest.csv").exists(), reason="no ../shared/data")
-
-
-def consistent_period(driver="d0", name="p0", n=200, split="calibration", seed=0):
-    """A follower whose spacing is the trapezoid integral of relative speed (as Eq. 3 integrates)."""
-    rng = np.random.default_rng(seed)
-    vl = np.clip(12 + np.cumsum(rng.normal(0, 0.03, n)), 0, None)
-    v = np.clip(vl + 0.5 * np.sin(np.arange(n) / 20), 0, None)
-    dv = vl - v
-    s = 20 + np.concatenate([[0], np.cumsum((dv[1:] + dv[:-1]) / 2 * 0.1)])
-    return Period(driver, name, split, vl, v, s)
 
 
 def native_frame(**changes):

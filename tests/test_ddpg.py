@@ -28,35 +28,16 @@ from carfollow.models.ddpg.networks import DDPGPolicy, init_table, network_shape
 from carfollow.models.ddpg.noise import OUNoise
 from carfollow.models.ddpg.trainer import BatchTrainer
 from carfollow.models.nets import scale_states
-from carfollow.models.selection import DEFAULT_HOLDOUT
 from carfollow.models.zero import ZeroPolicy
 from carfollow.sim import simulate
 
-TINY = {"episodes": 2, "replay_start": 40, "batch_size": 16, "buffer_size": 300, "noise_block": 64, "hidden": 8}
-
-
-def make_periods(driver: str, n_cal: int, n_val: int, length: int, seed: int) -> list[Period]:
-    """A leader with a smooth speed profile and a follower tracking it 1 s later, 15-20 m behind."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n_cal + n_val):
-        t = np.arange(length) * 0.1
-        vl = 10 + 2 * np.sin(0.4 * t + rng.uniform(0, 6))
-        vf = np.concatenate([np.full(10, vl[0]), vl[:-10]])
-        gap = rng.uniform(15, 20) + np.cumsum(vl - vf) * 0.1
-        out.append(Period(driver, f"{driver}-{i}", "calibration" if i < n_cal else "validation", vl, vf, gap))
-    return out
+from .helpers import TINY_DDPG_CONFIG, ddpg_trainer, make_periods
 
 
 @pytest.fixture(scope="module")
 def data() -> Dataset:
     # drivers with different period counts and lengths: lockstep must mask agents that finish early
     return Dataset(make_periods("a", 4, 2, 40, 1) + make_periods("b", 3, 2, 30, 2) + make_periods("c", 5, 2, 35, 3))
-
-
-def trainer(data, drivers, path, seed=3, holdout=DEFAULT_HOLDOUT, **overrides) -> BatchTrainer:
-    cfg = DDPGConfig(**{**TINY, **overrides})
-    return BatchTrainer(cfg, drivers, data, seed, path / "state.pt", progress=False, holdout=holdout)
 
 
 def strip_timing(history):
@@ -85,12 +66,12 @@ def assert_histories_close(h1, h2):
 ])
 def test_agents_trained_together_equal_agents_trained_alone(data, tmp_path, overrides):
     drivers = ["a", "b", "c"]
-    together = trainer(data, drivers, tmp_path / "all", **overrides)
+    together = ddpg_trainer(data, drivers, tmp_path / "all", **overrides)
     together.run(resume=False)
     assert all(h[-1]["updates"] > 0 for h in together.history), "tiny config must update"
     assert len({int(s) for s in together.steps}) == 3, "agents must differ in episode length"
     for k, d in enumerate(drivers):
-        alone = trainer(data, [d], tmp_path / d, **overrides)
+        alone = ddpg_trainer(data, [d], tmp_path / d, **overrides)
         alone.run(resume=False)
         for name in ("params", "targets"):
             torch.testing.assert_close(getattr(together.learner, name)[k], getattr(alone.learner, name)[0],
@@ -113,11 +94,11 @@ def test_updates_that_skip_idle_agents_change_nothing(data, tmp_path, monkeypatc
     subsets = []
     subset = DDPGLearner.subset
     monkeypatch.setattr(DDPGLearner, "subset", lambda self, agents: subsets.append(agents.tolist()) or subset(self, agents))
-    compact = trainer(data, drivers, tmp_path / "compact", **overrides)
+    compact = ddpg_trainer(data, drivers, tmp_path / "compact", **overrides)
     compact.run(resume=False)
     assert [0, 2] in subsets and len(subsets) >= 3, subsets  # b idles before replay start; all finish apart
     monkeypatch.setattr(BatchTrainer, "_compact", lambda self, part, m: None)
-    full = trainer(data, drivers, tmp_path / "full", **overrides)
+    full = ddpg_trainer(data, drivers, tmp_path / "full", **overrides)
     full.run(resume=False)
     for a, b in zip(_leaves(compact.learner.state_dict()), _leaves(full.learner.state_dict()), strict=True):
         assert torch.equal(a, b)
@@ -127,7 +108,7 @@ def test_updates_that_skip_idle_agents_change_nothing(data, tmp_path, monkeypatc
 def test_same_seed_same_run_other_seed_other_run(data, tmp_path):
     runs = []
     for i, seed in enumerate((5, 5, 6)):
-        t = trainer(data, ["a", "b"], tmp_path / str(i), seed=seed)
+        t = ddpg_trainer(data, ["a", "b"], tmp_path / str(i), seed=seed)
         t.run(resume=False)
         runs.append(t)
     assert torch.equal(runs[0].learner.params, runs[1].learner.params)
@@ -153,12 +134,12 @@ def test_seeds_trained_together_are_bitwise_each_seed_trained_alone(data, tmp_pa
     those of a run of the agent alone."""
     drivers, seeds = ["a", "b"], [5, 6]
     agents = [(d, s) for s in seeds for d in drivers]
-    together = BatchTrainer(DDPGConfig(**TINY), [d for d, _ in agents], data, 0, tmp_path / "all.pt",
+    together = BatchTrainer(DDPGConfig(**TINY_DDPG_CONFIG), [d for d, _ in agents], data, 0, tmp_path / "all.pt",
                             progress=False, seeds=[s for _, s in agents])
     together.run(resume=False)
     assert len({float(together.learner.params[k].sum()) for k in range(len(agents))}) == len(agents)
     for i, s in enumerate(seeds):
-        per_seed = trainer(data, drivers, tmp_path / f"seed-{s}", seed=s)
+        per_seed = ddpg_trainer(data, drivers, tmp_path / f"seed-{s}", seed=s)
         per_seed.run(resume=False)
         for j, d in enumerate(drivers):
             k = i * len(drivers) + j
@@ -169,7 +150,7 @@ def test_seeds_trained_together_are_bitwise_each_seed_trained_alone(data, tmp_pa
             assert together.choices(k) == per_seed.choices(j)
             assert together.reference["initial"]["validation"][k] == per_seed.reference["initial"]["validation"][j]
     for k, (d, s) in enumerate(agents):
-        alone = trainer(data, [d], tmp_path / f"{d}-{s}", seed=s)
+        alone = ddpg_trainer(data, [d], tmp_path / f"{d}-{s}", seed=s)
         alone.run(resume=False)
         for key in ("params", "targets", "actor_v", "critic_v", "memory", "steps"):
             assert torch.equal(agent_rows(together, k)[key], agent_rows(alone, 0)[key]), (d, s, key)
@@ -192,7 +173,7 @@ def test_fit_of_several_seeds_writes_each_seeds_own_checkpoints(data, tmp_path):
 def test_subnormals_are_flushed_only_while_training(data, tmp_path):
     subnormal = torch.tensor([1e-39])
     seen = []
-    t = trainer(data, ["a"], tmp_path, episodes=1)
+    t = ddpg_trainer(data, ["a"], tmp_path, episodes=1)
     real_update = t.learner.update
 
     def update(*args):  # runs inside the training loop
@@ -413,7 +394,7 @@ def test_polyak_update_and_masked_learner_update():
 
 # --- checkpoints, resume, fit --------------------------------------------------------------------
 def test_resume_after_interruption_equals_uninterrupted_run(data, tmp_path):
-    full = trainer(data, ["a", "b"], tmp_path / "full", episodes=3)
+    full = ddpg_trainer(data, ["a", "b"], tmp_path / "full", episodes=3)
     full.run(resume=False)
 
     class Killed(Exception):
@@ -423,11 +404,11 @@ def test_resume_after_interruption_equals_uninterrupted_run(data, tmp_path):
         if episode == 2:
             raise Killed
 
-    cut = trainer(data, ["a", "b"], tmp_path / "cut", episodes=3)
+    cut = ddpg_trainer(data, ["a", "b"], tmp_path / "cut", episodes=3)
     cut.on_episode = kill_after_two
     with pytest.raises(Killed):
         cut.run(resume=True)
-    resumed = trainer(data, ["a", "b"], tmp_path / "cut", episodes=3)
+    resumed = ddpg_trainer(data, ["a", "b"], tmp_path / "cut", episodes=3)
     resumed.run(resume=True)
     assert resumed.episodes_done == 3 and len(resumed.history[0]) == 3
     for name in ("params", "targets"):
@@ -436,13 +417,13 @@ def test_resume_after_interruption_equals_uninterrupted_run(data, tmp_path):
     assert torch.equal(full.buffer.table, resumed.buffer.table)
     assert strip_timing(full.history) == strip_timing(resumed.history)
 
-    changed = trainer(data, ["a", "b"], tmp_path / "cut", episodes=3, gamma=0.5)
+    changed = ddpg_trainer(data, ["a", "b"], tmp_path / "cut", episodes=3, gamma=0.5)
     with pytest.raises(ValueError, match="gamma"):
         changed.run(resume=True)
 
 
 def _task(data, tmp_path, drivers, force=False, seed=1, **overrides):
-    return FitTask(model=DDPGConfig(**{**TINY, **overrides}), data=data, drivers=drivers, seed=seed,
+    return FitTask(model=DDPGConfig(**{**TINY_DDPG_CONFIG, **overrides}), data=data, drivers=drivers, seed=seed,
                    out_dir=tmp_path / "job", log_dir=tmp_path / "job" / "tb", config_yaml="model: tiny\n",
                    force=force, progress=False)
 
@@ -494,7 +475,7 @@ def test_policy_checkpoint_round_trip(data, tmp_path):
 
 
 def test_paper_and_honest_selection_keep_the_best_episode(data, tmp_path):
-    tr = trainer(data, ["a", "c"], tmp_path, episodes=3, holdout=0.4)  # selection: honest, the default
+    tr = ddpg_trainer(data, ["a", "c"], tmp_path, episodes=3, holdout=0.4)  # selection: honest, the default
     snapshots = []
     tr.on_episode = lambda t, ep: snapshots.append(t.learner.params.clone())
     tr.run(resume=False)
@@ -526,7 +507,7 @@ SCRIPTED = {"holdout": [[0.5, 0.2, 0.4, 0.3], [0.3, 0.4, 0.6, 0.1]],
 def test_honest_selection_keeps_the_episode_best_on_the_slice_not_on_validation_or_calibration(data, tmp_path):
     """The trainer's own scores replaced by scripted ones where the slice, validation and
     calibration disagree: the honest rule (the default) must keep the slice's best episode."""
-    tr = trainer(data, ["a", "c"], tmp_path, episodes=4, holdout=0.4)
+    tr = ddpg_trainer(data, ["a", "c"], tmp_path, episodes=4, holdout=0.4)
     episode = iter(range(4))
 
     def scripted(policy):
@@ -550,11 +531,11 @@ def test_honest_selection_keeps_the_episode_best_on_the_slice_not_on_validation_
 
 def test_bad_config_is_rejected_with_the_key_named(data, tmp_path):
     with pytest.raises(ValueError, match="reward"):
-        trainer(data, ["a"], tmp_path, reward="distance")
+        ddpg_trainer(data, ["a"], tmp_path, reward="distance")
     with pytest.raises(ValueError, match="selection_holdout"):
-        trainer(data, ["b"], tmp_path, selection="honest", holdout=0.0)
+        ddpg_trainer(data, ["b"], tmp_path, selection="honest", holdout=0.0)
     with pytest.raises(ValueError, match="selection_holdout"):
-        trainer(data, ["b"], tmp_path, holdout=1.0)
+        ddpg_trainer(data, ["b"], tmp_path, holdout=1.0)
 
 
 def test_reward_grows_as_disparity_shrinks():
@@ -598,7 +579,7 @@ def pool() -> Dataset:
 
 
 def test_pooled_episodes_draw_without_replacement_from_their_own_stream(pool, tmp_path):
-    tr = trainer(pool, ["pool"], tmp_path, episodes=3, periods_per_episode=4)
+    tr = ddpg_trainer(pool, ["pool"], tmp_path, episodes=3, periods_per_episode=4)
     tr.run(resume=False)
     drawn = [e["drawn_periods"] for e in tr.history[0]]
     n = len(tr.agents[0].train)
@@ -611,17 +592,17 @@ def test_pooled_episodes_draw_without_replacement_from_their_own_stream(pool, tm
     assert drawn == [sorted(torch.randperm(n, generator=g)[:4].tolist()) for _ in range(3)]
     # ... and no other stream is shifted: a run that draws nothing starts from the same weights,
     # exploration and minibatch numbers
-    fresh = trainer(pool, ["pool"], tmp_path / "fresh", episodes=1, periods_per_episode=4)
-    whole = trainer(pool, ["pool"], tmp_path / "whole", episodes=1, periods_per_episode=0)
+    fresh = ddpg_trainer(pool, ["pool"], tmp_path / "fresh", episodes=1, periods_per_episode=4)
+    whole = ddpg_trainer(pool, ["pool"], tmp_path / "whole", episodes=1, periods_per_episode=0)
     assert torch.equal(fresh.learner.params, whole.learner.params)
     assert torch.equal(fresh.explore.block, whole.explore.block) and torch.equal(fresh.replay.block, whole.replay.block)
 
 
 def test_drivers_with_at_most_periods_per_episode_train_as_before(data, tmp_path):
     """The default (70) never draws for a driver with 70 periods or fewer: bitwise the run of 0 (all)."""
-    default = trainer(data, ["a", "c"], tmp_path / "default", episodes=2, period_order="shuffle")
+    default = ddpg_trainer(data, ["a", "c"], tmp_path / "default", episodes=2, period_order="shuffle")
     default.run(resume=False)
-    everything = trainer(data, ["a", "c"], tmp_path / "all", episodes=2, period_order="shuffle",
+    everything = ddpg_trainer(data, ["a", "c"], tmp_path / "all", episodes=2, period_order="shuffle",
                          periods_per_episode=0)
     everything.run(resume=False)
     assert default.cfg.periods_per_episode == 70
@@ -631,7 +612,7 @@ def test_drivers_with_at_most_periods_per_episode_train_as_before(data, tmp_path
 
 
 def test_pooled_run_resumes_bit_for_bit(pool, tmp_path):
-    full = trainer(pool, ["pool"], tmp_path / "full", episodes=3, periods_per_episode=4)
+    full = ddpg_trainer(pool, ["pool"], tmp_path / "full", episodes=3, periods_per_episode=4)
     full.run(resume=False)
 
     class Killed(Exception):
@@ -641,11 +622,11 @@ def test_pooled_run_resumes_bit_for_bit(pool, tmp_path):
         if episode == 1:
             raise Killed
 
-    cut = trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
+    cut = ddpg_trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
     cut.on_episode = kill_after_one
     with pytest.raises(Killed):
         cut.run(resume=True)
-    resumed = trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
+    resumed = ddpg_trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4)
     resumed.run(resume=True)
     assert torch.equal(full.learner.params, resumed.learner.params)
     assert torch.equal(full.buffer.table, resumed.buffer.table)
@@ -656,4 +637,4 @@ def test_pooled_run_resumes_bit_for_bit(pool, tmp_path):
     state["state"]["episodes_done"] = 1
     torch.save(state, tmp_path / "cut" / "state.pt")
     with pytest.raises(ValueError, match="periods_per_episode=0"):
-        trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4).run(resume=True)
+        ddpg_trainer(pool, ["pool"], tmp_path / "cut", episodes=3, periods_per_episode=4).run(resume=True)

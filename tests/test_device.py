@@ -18,16 +18,15 @@ from carfollow.models.checkpoint import on_cpu
 from carfollow.runtime import resolve_device
 from carfollow.train import NOT_RESULTS, job_fingerprint, run
 
-from .test_reliability import TINY_DDPG
-from .test_train_config import compose_train, tiny_dataset
+from .helpers import TINY_DDPG, compose_train
 
 ROOT = Path(__file__).resolve().parents[1]
 NO_CUDA = not torch.cuda.is_available()
 
 
-def test_ddpg_v_trains_with_device_cpu(tmp_path):
+def test_ddpg_v_trains_with_device_cpu(tmp_path, tiny_data):
     """``python -m carfollow.train model=ddpg_v device=cpu`` on a tiny custom file, in-process."""
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     cfg = compose_train(["model=ddpg_v", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs",
                          "driver=all", "device=cpu", "progress=false", "model.episodes=2", *TINY_DDPG])
     out = tmp_path / "runs" / "job"
@@ -47,8 +46,8 @@ def test_the_device_is_part_of_the_fingerprint():
 
 
 @pytest.mark.skipif(not NO_CUDA, reason="this machine has CUDA: the error for a missing GPU cannot happen here")
-def test_device_cuda_without_cuda_is_one_clear_error_before_any_work(tmp_path):
-    data = tiny_dataset(tmp_path)
+def test_device_cuda_without_cuda_is_one_clear_error_before_any_work(tmp_path, tiny_data):
+    data = tiny_data
     cfg = compose_train(["model=ddpg_v", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs",
                          "device=cuda"])
     with pytest.raises(ConfigError, match=r"device=cuda but torch\.cuda\.is_available\(\) is False"):
@@ -129,7 +128,7 @@ def test_the_task_device_reaches_every_fitter(tmp_path, monkeypatch):
     from carfollow.models.rnn import RNNConfig
     from carfollow.models.rnn import fit as fit_rnn
 
-    from .test_ddpg import make_periods
+    from .helpers import make_periods
 
     data = Dataset(make_periods("a", 4, 2, 30, 1))
     seen = {}

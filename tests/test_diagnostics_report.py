@@ -17,7 +17,7 @@ from carfollow.report.writer import FOLLOWNET_NGSIM, bounds_md, real_data_md
 from carfollow.sim import simulate
 from carfollow.sim.metrics import evaluate, summarize
 
-from .test_idm import known_idm_periods
+from .helpers import known_idm_periods
 
 
 def test_params_at_bounds_uses_one_percent_of_the_range():

@@ -9,7 +9,7 @@ import pytest
 from carfollow import fingerprint
 from carfollow.train import job_fingerprint, job_modules
 
-from .test_train_config import compose_train, tiny_dataset
+from .helpers import compose_train
 
 PACKAGE = Path(fingerprint.__file__).resolve().parent
 
@@ -53,11 +53,11 @@ def test_a_ddpg_job_runs_the_simulator_and_data_layers_but_not_traffic_sumo_or_o
 
 
 @pytest.fixture
-def ddpg_job(tmp_path):
+def ddpg_job(tmp_path, tiny_data):
     """A copy of the package (edited by the tests, file by file) and a DDPGvRT job's config."""
     copy = tmp_path / "carfollow"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     cfg = compose_train(["model=ddpg_vrt", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs"])
     return copy, cfg
 
@@ -89,10 +89,10 @@ def test_an_edit_of_the_simulator_refits_a_ddpg_job_naming_the_file(ddpg_job):
     assert line.startswith("code of ddpg: ") and line.endswith("; carfollow/sim/simulator.py changed")  # that file only
 
 
-def test_a_fingerprint_of_the_whole_package_code_is_refused_naming_the_code(tmp_path):
+def test_a_fingerprint_of_the_whole_package_code_is_refused_naming_the_code(tmp_path, tiny_data):
     """A job recorded by an older version (its code: one string over the whole package) is not
     reused: it is refused like any other change, the message naming the code."""
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     cfg = compose_train(["model=zero", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs"])
     fresh = job_fingerprint(cfg)
     old = {**fresh, "code": "0.1.0+0123456789ab"}

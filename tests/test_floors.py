@@ -96,7 +96,7 @@ def test_reference_rows_noise_off_and_the_mean_of_noise_draws(synth):
 def test_real_data_get_only_the_zero_row(tmp_path):
     from carfollow.data import Dataset
 
-    from .test_data import consistent_period
+    from .helpers import consistent_period
 
     ds = Dataset([consistent_period("a", "p0"), consistent_period("a", "p1", split="validation", seed=1)])
     path = ds.save(tmp_path / "real.parquet")

@@ -47,7 +47,7 @@ def full_fp32_matmuls():
 
 
 def _ddpg_data() -> Dataset:
-    from .test_ddpg import make_periods
+    from .helpers import make_periods
 
     return Dataset(make_periods("a", 4, 2, 60, 1) + make_periods("b", 3, 2, 50, 2))
 
@@ -140,7 +140,7 @@ def test_a_simulator_rollout_on_cuda_matches_the_cpu():
     from carfollow.models.idm import IDMPolicy
     from carfollow.models.nets import BatchedMLP
 
-    from .test_idm import known_idm_periods
+    from .helpers import known_idm_periods
 
     periods = known_idm_periods(n_periods=6)
     batch = PeriodBatch.from_periods(periods)
@@ -164,7 +164,7 @@ def test_an_nna_and_an_rnn_epoch_on_cuda_match_the_cpu():
     from carfollow.models.nna import MLPPolicy, NNaConfig, train_nets
     from carfollow.models.rnn import RNNConfig, RNNPolicy, train_rnns
 
-    from .test_nna import law_periods
+    from .helpers import law_periods
 
     a, b = law_periods(4, 0, "a", n=200), law_periods(4, 1, "b", n=200)
     groups, holdouts = [a[:3], b[:3]], [a[3:], b[3:]]
@@ -187,7 +187,7 @@ def test_an_idm_ga_generation_on_cuda_matches_the_cpu():
     from carfollow.models.calibrate_ga import SpacingObjective
     from carfollow.models.idm import LOWER, UPPER, IDMConfig
 
-    from .test_idm import known_idm_periods
+    from .helpers import known_idm_periods
 
     periods = known_idm_periods(n_periods=8)
     cfg = IDMConfig()
@@ -200,13 +200,12 @@ def test_an_idm_ga_generation_on_cuda_matches_the_cpu():
     np.testing.assert_allclose(e_gpu[same], e_cpu[same], rtol=1e-4)
 
 
-def test_a_train_job_with_device_cuda(tmp_path):
+def test_a_train_job_with_device_cuda(tmp_path, tiny_data):
     from carfollow.train import run
 
-    from .test_reliability import TINY_DDPG
-    from .test_train_config import compose_train, tiny_dataset
+    from .helpers import TINY_DDPG, compose_train
 
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     cfg = compose_train(["model=ddpg_v", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs",
                          "device=cuda", "progress=false", "model.episodes=2", *TINY_DDPG])
     result = run(cfg, tmp_path / "runs" / "job")

@@ -16,44 +16,17 @@ import pytest
 from omegaconf import OmegaConf
 
 from carfollow.config import custom_data_name
-from carfollow.data import Dataset, Period, load_dataset
+from carfollow.data import Dataset, load_dataset
 from carfollow.data.validate import DataError
 from carfollow.errors import ConfigError, JobRefused
 from carfollow.models.checkpoint import CheckpointError, load_checkpoint
 from carfollow.models.registry import safe_name
 from carfollow.train import resolve_drivers, run
 
-from .test_sweep import alive
-from .test_train_config import compose_train
+from .helpers import alive, compose_custom, compose_train, periods_of, write_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HYDRA_FULL_ERROR": ""}
-
-
-def periods_of(drivers, n=150, gaps=None) -> list[Period]:
-    """Three calibration and one validation period per driver: the follower repeats the leader's
-    speed 0.8 s later, around a gap of ``gaps[k]`` m for driver k (15 m by default)."""
-    rng = np.random.default_rng(0)
-    t = np.arange(n) * 0.1
-    out = []
-    for k, d in enumerate(drivers):
-        gap = 15.0 if gaps is None else gaps[k]
-        for i in range(4):
-            vl = 12 + 2 * np.sin(0.3 * t + rng.uniform(0, 6))
-            vf = np.concatenate([np.full(8, vl[0]), vl[:-8]])
-            s = gap + np.concatenate([[0.0], np.cumsum(vl - vf)[:-1] * 0.1])
-            out.append(Period(d, f"p{i}", "calibration" if i < 3 else "validation", vl, vf, s))
-    return out
-
-
-def write_csv(path: Path, periods: list[Period]) -> Path:
-    Dataset(periods).to_frame().to_csv(path, index=False)
-    return path
-
-
-def train(data: Path, root: Path, *overrides):
-    cfg = compose_train([f"data.path={data}", "data=custom", f"paths.root={root}", "progress=false", *overrides])
-    return cfg
 
 
 def job_dir(tmp_path, data: Path, model: str, driver="all", seed=0) -> Path:
@@ -71,11 +44,11 @@ def test_csv_ids_that_look_alike_as_numbers_stay_apart(tmp_path, ids):
 def test_loess_on_ids_3_and_03_trains_two_drivers_with_two_checkpoints(tmp_path):
     data = write_csv(tmp_path / "ids.csv", periods_of(["3", "03"], gaps=[12.0, 25.0]))
     out = tmp_path / "job"
-    result = run(train(data, tmp_path / "runs", "model=loess"), out)
+    result = run(compose_custom(data, tmp_path / "runs", "model=loess"), out)
     assert set(result["drivers"]) == {"3", "03"}
     files = sorted(p.name for p in (out / "models").glob("*.pt"))
     assert files == ["03.pt", "3.pt"]
-    assert run(train(data, tmp_path / "runs", "model=loess", "driver=03"), tmp_path / "one")["drivers"].keys() == {"03"}
+    assert run(compose_custom(data, tmp_path / "runs", "model=loess", "driver=03"), tmp_path / "one")["drivers"].keys() == {"03"}
 
 
 # --- 2. file names from ids are one to one ------------------------------------------------------------
@@ -85,7 +58,7 @@ def test_ids_x_slash_1_and_x_1_get_their_own_checkpoints_and_scores(tmp_path):
     # driver x/1 keeps a 12 m gap, x_1 a 25 m gap: each must be scored with its own model
     data = write_csv(tmp_path / "ids.csv", periods_of(["x/1", "x_1"], gaps=[12.0, 25.0]))
     out = tmp_path / "job"
-    result = run(train(data, tmp_path / "runs", "model=loess"), out)
+    result = run(compose_custom(data, tmp_path / "runs", "model=loess"), out)
     paths = result["checkpoints"]
     assert paths["x/1"] != paths["x_1"] and all(Path(p).exists() for p in paths.values())
     assert {load_checkpoint(p)["owner"]["driver"] for p in paths.values()} == {"x/1", "x_1"}
@@ -96,24 +69,24 @@ def test_ids_x_slash_1_and_x_1_get_their_own_checkpoints_and_scores(tmp_path):
 def test_ids_that_clash_on_a_case_insensitive_disk_are_an_error(tmp_path):
     data = write_csv(tmp_path / "ids.csv", periods_of(["A", "a"]))
     with pytest.raises(DataError, match=r"driver ids 'A' and 'a' would share the checkpoint file"):
-        run(train(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
+        run(compose_custom(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
 
 
 # --- 3. a job reuses only its own checkpoints ------------------------------------------------------------
 def test_a_checkpoint_of_another_model_in_a_jobs_folder_is_refused_naming_both(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
-    zero = run(train(data, tmp_path / "runs", "model=zero"), tmp_path / "zero")
+    zero = run(compose_custom(data, tmp_path / "runs", "model=zero"), tmp_path / "zero")
     loess_dir = tmp_path / "loess"
     (loess_dir / "models").mkdir(parents=True)
     shutil.copy(zero["checkpoints"]["a"], loess_dir / "models" / "a.pt")
     with pytest.raises(CheckpointError, match=r"a\.pt: this checkpoint is zero model 'zero' \(driver 'a'.*"
                                               r"not this job's loess model 'loess' \(driver 'a'"):
-        run(train(data, tmp_path / "runs", "model=loess"), loess_dir)
+        run(compose_custom(data, tmp_path / "runs", "model=loess"), loess_dir)
     # nor one of the same model written by another job (other settings: another fingerprint)
-    other = run(train(data, tmp_path / "runs", "model=loess", "model.span=0.5"), tmp_path / "other")
+    other = run(compose_custom(data, tmp_path / "runs", "model=loess", "model.span=0.5"), tmp_path / "other")
     shutil.copy(other["checkpoints"]["a"], loess_dir / "models" / "a.pt")
     with pytest.raises(CheckpointError, match=r"this checkpoint is loess model 'loess' .*job [0-9a-f]{12}\), not this"):
-        run(train(data, tmp_path / "runs", "model=loess"), loess_dir)
+        run(compose_custom(data, tmp_path / "runs", "model=loess"), loess_dir)
     assert (loess_dir / "models" / "a.pt").read_bytes() == Path(other["checkpoints"]["a"]).read_bytes()  # untouched
 
 
@@ -123,16 +96,16 @@ def test_a_checkpoint_that_records_no_owner_is_refused(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     save_checkpoint(tmp_path / "job" / "models" / "a.pt", "zero", {})
     with pytest.raises(CheckpointError, match="records no owning job"):
-        run(train(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
+        run(compose_custom(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
 
 
 def test_a_resumed_job_reuses_its_own_checkpoints(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     out = tmp_path / "job"
-    first = run(train(data, tmp_path / "runs", "model=loess"), out)
+    first = run(compose_custom(data, tmp_path / "runs", "model=loess"), out)
     (out / "metrics.json").unlink()  # interrupted after fitting: the checkpoints are this job's
     stamp = (out / "models" / "a.pt").stat().st_mtime_ns
-    assert run(train(data, tmp_path / "runs", "model=loess"), out)["drivers"] == first["drivers"]
+    assert run(compose_custom(data, tmp_path / "runs", "model=loess"), out)["drivers"] == first["drivers"]
     assert (out / "models" / "a.pt").stat().st_mtime_ns == stamp
 
 
@@ -193,7 +166,7 @@ def test_reproduce_into_another_runs_folder_writes_nothing(tmp_path):
 def test_a_kind_that_does_not_match_its_schema_is_a_config_error(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     with pytest.raises(ConfigError, match=r"model\.kind='idm', but model=loess holds the settings of kind 'loess'"):
-        run(train(data, tmp_path / "runs", "model=loess", "model.kind=idm"), tmp_path / "job")
+        run(compose_custom(data, tmp_path / "runs", "model=loess", "model.kind=idm"), tmp_path / "job")
     assert not (tmp_path / "job" / "fingerprint.json").exists()
 
 
@@ -228,7 +201,7 @@ def test_a_driver_without_validation_periods_is_warned_about(tmp_path, caplog):
     periods = [p for p in periods_of(["a", "b"]) if not (p.driver == "b" and p.split == "validation")]
     data = write_csv(tmp_path / "d.csv", periods)
     with caplog.at_level("WARNING", logger="carfollow.train"):
-        result = run(train(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
+        result = run(compose_custom(data, tmp_path / "runs", "model=zero"), tmp_path / "job")
     assert result["drivers"]["b"]["validation"] == {}
     assert "driver 'b' has no validation periods" in caplog.text
 
@@ -240,40 +213,40 @@ def test_after_a_data_error_the_fixed_file_runs_without_force(tmp_path):
     bad.loc[3, "spacing"] = -1.0
     bad.to_csv(path, index=False)
     with pytest.raises(DataError, match="spacing -1 m <= 0"):
-        run(train(path, tmp_path / "runs", "model=zero"), tmp_path / "job")
+        run(compose_custom(path, tmp_path / "runs", "model=zero"), tmp_path / "job")
     frame.to_csv(path, index=False)
-    assert set(run(train(path, tmp_path / "runs", "model=zero"), tmp_path / "job")["drivers"]) == {"a", "b"}
+    assert set(run(compose_custom(path, tmp_path / "runs", "model=zero"), tmp_path / "job")["drivers"]) == {"a", "b"}
 
 
 def test_an_interrupted_job_that_saved_models_is_still_protected(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     out = tmp_path / "job"
-    run(train(data, tmp_path / "runs", "model=zero"), out)
+    run(compose_custom(data, tmp_path / "runs", "model=zero"), out)
     (out / "metrics.json").unlink()
     with pytest.raises(JobRefused, match=r"started \(and interrupted\) with other inputs"):
-        run(train(data, tmp_path / "runs", "model=zero", "seed=3"), out)
+        run(compose_custom(data, tmp_path / "runs", "model=zero", "seed=3"), out)
 
 
 def test_a_metrics_file_edited_by_hand_is_refused_or_redone(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     out = tmp_path / "job"
-    first = run(train(data, tmp_path / "runs", "model=zero"), out)
+    first = run(compose_custom(data, tmp_path / "runs", "model=zero"), out)
     metrics = json.loads((out / "metrics.json").read_text())
     metrics["drivers"]["a"]["validation"]["spacing_rmspe"] = 0.0001
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     with pytest.raises(JobRefused, match=r"metrics\.json was changed since its job wrote it"):
-        run(train(data, tmp_path / "runs", "model=zero"), out)
-    redone = run(OmegaConf.merge(train(data, tmp_path / "runs", "model=zero"), {"redo_changed": True}), out)
+        run(compose_custom(data, tmp_path / "runs", "model=zero"), out)
+    redone = run(OmegaConf.merge(compose_custom(data, tmp_path / "runs", "model=zero"), {"redo_changed": True}), out)
     assert redone["drivers"] == first["drivers"]
-    assert run(train(data, tmp_path / "runs", "model=zero"), out)["drivers"] == first["drivers"]  # reusable again
+    assert run(compose_custom(data, tmp_path / "runs", "model=zero"), out)["drivers"] == first["drivers"]  # reusable again
 
 
 def test_negative_driver_index_and_zero_threads_are_rejected(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b"]))
     with pytest.raises(KeyError, match="there are no negative ones"):
-        run(train(data, tmp_path / "runs", "model=zero", "driver=-1"), tmp_path / "job")
+        run(compose_custom(data, tmp_path / "runs", "model=zero", "driver=-1"), tmp_path / "job")
     with pytest.raises(ConfigError, match="threads=0: a job needs at least 1"):
-        run(train(data, tmp_path / "runs", "model=zero", "threads=0"), tmp_path / "job2")
+        run(compose_custom(data, tmp_path / "runs", "model=zero", "threads=0"), tmp_path / "job2")
 
 
 def test_inf_is_named_as_inf(tmp_path):

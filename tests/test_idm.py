@@ -16,9 +16,7 @@ from carfollow.sim import simulate
 from carfollow.sim import simulator as sim_module
 from carfollow.sim.metrics import evaluate
 
-from .helpers import leader_profile
-
-TRUE = (18.0, 1.4, 1.3, 1.8, 4.0, 2.5)  # v0, T, a_max, b_comf, beta, s0
+from .helpers import TRUE_IDM, known_idm_periods
 
 
 def idm_by_hand(v, dv, S, v0, T, a, b, beta, s0):
@@ -42,16 +40,16 @@ def test_policy_matches_hand_computation_of_eq_1_2():
 
 
 def test_guards_keep_the_formula_finite_at_zero_or_negative_spacing():
-    policy = IDMPolicy(torch.tensor([TRUE]), min_spacing=0.1, max_deceleration=9.0)
+    policy = IDMPolicy(torch.tensor([TRUE_IDM]), min_spacing=0.1, max_deceleration=9.0)
     acc, _ = policy.act(states((10.0, -2.0, 0.0), (10.0, -2.0, -3.0), (5.0, 0.0, 1e-9)), None)
     assert torch.isfinite(acc).all()
     assert torch.equal(acc, torch.full_like(acc, -9.0))  # clamped spacing 0.1 m: maximal braking
-    mild = IDMPolicy(torch.tensor([TRUE]), max_deceleration=1e4).act(states((1.0, 0.0, 0.05)), None)[0]
-    assert float(mild) == pytest.approx(idm_by_hand(1.0, 0.0, 0.1, *TRUE))  # S below 0.1 reads as 0.1
+    mild = IDMPolicy(torch.tensor([TRUE_IDM]), max_deceleration=1e4).act(states((1.0, 0.0, 0.05)), None)[0]
+    assert float(mild) == pytest.approx(idm_by_hand(1.0, 0.0, 0.1, *TRUE_IDM))  # S below 0.1 reads as 0.1
 
 
 def test_parameter_sets_are_independent_models():
-    params = torch.tensor([TRUE, (30.0, 1.0, 2.0, 1.0, 4.0, 1.0), (10.0, 2.5, 0.8, 3.0, 2.0, 4.0)])
+    params = torch.tensor([TRUE_IDM, (30.0, 1.0, 2.0, 1.0, 4.0, 1.0), (10.0, 2.5, 0.8, 3.0, 2.0, 4.0)])
     s = torch.tensor([[12.0, -1.0, 20.0], [8.0, 0.5, 15.0]], dtype=torch.float64)
     acc, _ = IDMPolicy(params).act(s.expand(3, 2, 3).unsqueeze(2), None)
     for m in range(3):
@@ -67,20 +65,6 @@ def test_bad_parameters_are_rejected():
         IDMPolicy(torch.tensor([[20.0, -1.0, 1.0, 1.0, 4.0, 2.0]]))
 
 
-def known_idm_periods(params=TRUE, n_periods=8, seed=0, driver="syn"):
-    """Calibration periods whose follower IS an IDM with ``params``, simulated by the package."""
-    rng = np.random.default_rng(seed)
-    leaders = [leader_profile(rng) for _ in range(n_periods)]
-    v0 = [lv[0] * rng.uniform(0.8, 1.1) for lv in leaders]
-    s0 = [2.5 + 1.4 * v + rng.uniform(-2, 6) for v in v0]
-    stubs = [Period(driver, f"p{i}", "calibration", lv, np.full(len(lv), v), np.full(len(lv), s))
-             for i, (lv, v, s) in enumerate(zip(leaders, v0, s0))]
-    roll = simulate(IDMPolicy(torch.tensor([params])), PeriodBatch.from_periods(stubs, dtype=torch.float64))
-    assert not roll.collided.any()
-    return [replace(p, v_follower=roll.speed[0, i].numpy().copy(), spacing=roll.spacing[0, i].numpy().copy())
-            for i, p in enumerate(stubs)]
-
-
 SMALL_GA = {"population": 300, "max_generations": 60, "stall_generations": 20, "runs": 1}
 
 
@@ -92,7 +76,7 @@ def test_ga_recovers_a_known_idm_driver():
     got = dict(zip(PARAM_NAMES, best.params))
     # v0 (the leader reaches 26 m/s), T and s0 are well identified; beta and b_comf much less so.
     for name, rel in (("v0", 0.05), ("T", 0.1), ("s0", 0.25), ("a_max", 0.25), ("b_comf", 0.5), ("beta", 0.5)):
-        true = TRUE[PARAM_NAMES.index(name)]
+        true = TRUE_IDM[PARAM_NAMES.index(name)]
         assert abs(got[name] - true) <= rel * true, f"{name}: got {got[name]:.3f}, true {true}"
     # The objective is the package's pooled Eq. 5 on those periods, re-scored independently here.
     roll = simulate(IDMPolicy(torch.as_tensor(best.params[None])), PeriodBatch.from_periods(periods, dtype=torch.float64))
@@ -106,10 +90,10 @@ def test_collision_is_penalised_per_colliding_period():
     crash = Period("c", "crash", "calibration", np.zeros(n), np.full(n, 15.0), np.full(n, 1.0))  # 12.5 m to stop
     calm = known_idm_periods(n_periods=1)[0]
     cfg = IDMConfig(collision_penalty=1.0)
-    fitness, rmspe, coll = SpacingObjective([crash, calm], cfg)(np.array([TRUE, TRUE]))
+    fitness, rmspe, coll = SpacingObjective([crash, calm], cfg)(np.array([TRUE_IDM, TRUE_IDM]))
     assert coll.tolist() == [1, 1]
     np.testing.assert_allclose(fitness, rmspe + 1.0)
-    fitness0, _, coll0 = SpacingObjective([calm], cfg)(np.array([TRUE]))
+    fitness0, _, coll0 = SpacingObjective([calm], cfg)(np.array([TRUE_IDM]))
     assert coll0.tolist() == [0] and fitness0[0] < 1e-3
 
 
@@ -172,13 +156,13 @@ def test_the_run_kept_is_the_best_on_the_slice_not_on_calibration_fitness_or_val
     fit periods' law with the lowest calibration fitness. The slice's law must be kept."""
     import carfollow.models.calibrate_ga as ga
 
-    fit_part = known_idm_periods(TRUE, n_periods=4, seed=0, driver="a")
+    fit_part = known_idm_periods(TRUE_IDM, n_periods=4, seed=0, driver="a")
     held = [replace(p, period="slice") for p in known_idm_periods(AGGRESSIVE, n_periods=1, seed=1, driver="a")]
     val = [replace(p, period=f"v{i}", split="validation")
            for i, p in enumerate(known_idm_periods(CAUTIOUS, n_periods=2, seed=2, driver="a"))]
-    scripted = [(TRUE, 0.001), (AGGRESSIVE, 0.2), (CAUTIOUS, 0.3)]  # (params, calibration fitness)
+    scripted = [(TRUE_IDM, 0.001), (AGGRESSIVE, 0.2), (CAUTIOUS, 0.3)]  # (params, calibration fitness)
 
-    def fake_calibrate(periods, cfg, seed, progress=False, desc=""):
+    def fake_calibrate(periods, cfg, seed, progress=False, desc="", device="cpu"):
         assert [p.period for p in periods] == ["p0", "p1", "p2", "p3"]  # the GA sees the fit part only
         runs = [ga.RunResult(seed + r, np.array(params), f, f, 0, 1, [f], [f]) for r, (params, f) in enumerate(scripted)]
         return min(runs, key=lambda r: r.fitness), runs
@@ -243,7 +227,7 @@ def test_length_groups_cover_every_period_once_and_do_not_change_the_fitness():
     periods = known_idm_periods(n_periods=5)
     periods = [replace(p, v_leader=p.v_leader[:n], v_follower=p.v_follower[:n], spacing=p.spacing[:n])
                for p, n in zip(periods, (300, 80, 250, 120, 60))]
-    X = np.array([TRUE, (30.0, 1.0, 2.0, 1.0, 4.0, 1.0), (10.0, 2.5, 0.8, 3.0, 2.0, 4.0)])
+    X = np.array([TRUE_IDM, (30.0, 1.0, 2.0, 1.0, 4.0, 1.0), (10.0, 2.5, 0.8, 3.0, 2.0, 4.0)])
     grouped = SpacingObjective(periods, IDMConfig(bucket_overhead=0.0, step_elements=2))
     single = SpacingObjective(periods, IDMConfig(bucket_overhead=-1.0))
     assert len(grouped.buckets) == 5 and len(single.buckets) == 1

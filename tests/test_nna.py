@@ -11,20 +11,7 @@ from carfollow.models import FitTask, driver_seed, load_policy
 from carfollow.models.nna import MLPPolicy, NNaConfig, fit, observed_windows, train_nets, training_samples
 from carfollow.sim import simulate
 
-from .helpers import LinearLaw, leader_profile
-
-
-def law_periods(n_periods, seed, driver="d", n=300, law=None):
-    """Periods whose follower obeys ``law``, with that acceleration recorded."""
-    rng = np.random.default_rng(seed)
-    stubs = []
-    for i in range(n_periods):
-        lv = leader_profile(rng, n)
-        stubs.append(Period(driver, f"p{i}", "calibration", lv, np.full(n, lv[0]),
-                            np.full(n, 5 + 1.5 * lv[0] + rng.uniform(-3, 5))))
-    roll = simulate(law or LinearLaw(), PeriodBatch.from_periods(stubs, dtype=torch.float64))
-    return [replace(p, v_follower=roll.speed[0, i].numpy().copy(), spacing=roll.spacing[0, i].numpy().copy(),
-                    a_follower=roll.acceleration[0, i].numpy().copy()) for i, p in enumerate(stubs)]
+from .helpers import LinearLaw, law_periods
 
 
 def state_rows(periods):

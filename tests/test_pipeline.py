@@ -17,8 +17,6 @@ from carfollow.reproduce import run as reproduce
 from carfollow.sim.scoring import score_policy
 from carfollow.train import CONF_DIR
 
-from .test_train_config import tiny_dataset
-
 pytestmark = pytest.mark.slow
 
 RESULT_KEYS = {"profile", "data", "table1", "styles", "models", "adaptivity", "timings", "versions", "config",
@@ -128,8 +126,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     assert refit["adaptivity"]["runs"][0]["spacing_rmspe"][0] != results["adaptivity"]["runs"][0]["spacing_rmspe"][0]
 
 
-def test_submitit_local_launcher(tmp_path):
-    data = tiny_dataset(tmp_path)
+def test_submitit_local_launcher(tmp_path, tiny_data):
+    data = tiny_data
     cmd = [sys.executable, "-m", "carfollow.train", "-m", "model=zero", "driver=a,b", "data=custom",
            f"data.path={data}", f"paths.root={tmp_path}/out", "hydra/launcher=submitit_local",
            "hydra.launcher.timeout_min=5"]

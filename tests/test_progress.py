@@ -77,10 +77,10 @@ def every_call(monkeypatch, caplog):
 def test_a_ddpg_episode_logs_its_steps(every_call, tmp_path):
     from carfollow.data.dataset import Dataset
 
-    from .test_ddpg import make_periods, trainer
+    from .helpers import ddpg_trainer, make_periods
 
     data = Dataset(make_periods("a", 3, 1, 40, 1) + make_periods("b", 3, 1, 30, 2))
-    trainer(data, ["a", "b"], tmp_path, episodes=1).run(resume=False)
+    ddpg_trainer(data, ["a", "b"], tmp_path, episodes=1).run(resume=False)
     steps = [m for m in lines(every_call) if m.startswith("ddpg_v x2 episode 1/1: ")]
     # the longest episode: a's 2 training periods (the third is the selection slice) of 40 samples, 39 steps each
     # one line before each step: the steps done so far
@@ -94,11 +94,10 @@ def test_nna_and_rnn_log_their_updates(every_call):
     from carfollow.models.nna import NNaConfig, train_nets
     from carfollow.models.rnn import RNNConfig, train_rnns
 
-    from .test_nna import law_periods
-    from .test_rnn import periods
+    from .helpers import law_periods, linear_law_periods
 
     train_nets([law_periods(2, 0, n=60)], [0], NNaConfig(epochs=2, batch_size=32), desc="nna")
-    train_rnns([periods(2, 0, n=40)], [0], RNNConfig(hidden=4, epochs=2, batch_periods=1), desc="rnn")
+    train_rnns([linear_law_periods(2, 0, n=40)], [0], RNNConfig(hidden=4, epochs=2, batch_periods=1), desc="rnn")
     msgs = lines(every_call)
     assert "nna: 1 network(s): 1/8 updates (12 %)" in msgs[0] and "ETA at most" in msgs[0]
     assert any(m.startswith("nna: 1 network(s): 8/8 updates") and m.endswith("1 epoch(s) done, 0/1 stopped early or finished")
@@ -110,7 +109,7 @@ def test_the_idm_ga_logs_its_generations(every_call):
     from carfollow.models.calibrate_ga import calibrate
     from carfollow.models.idm import IDMConfig
 
-    from .test_idm import known_idm_periods
+    from .helpers import known_idm_periods
 
     cfg = IDMConfig(population=10, max_generations=3, stall_generations=3, runs=2, lockstep=1)
     calibrate(known_idm_periods(n_periods=1), cfg, seed=0, desc="idm a")
@@ -126,7 +125,7 @@ def test_the_idm_ga_in_worker_processes_logs_while_it_waits_and_gives_the_same_r
     from carfollow.models.calibrate_ga import calibrate
     from carfollow.models.idm import IDMConfig
 
-    from .test_idm import known_idm_periods
+    from .helpers import known_idm_periods
 
     periods = known_idm_periods(n_periods=1)
     cfg = IDMConfig(population=10, max_generations=3, stall_generations=3, runs=2, lockstep=1)

@@ -14,7 +14,7 @@ from carfollow.models.nna import NNaConfig
 from carfollow.models.rnn import RNNConfig
 from carfollow.models.selection import holdout_count, selection_split
 
-from .test_ddpg import make_periods
+from .helpers import make_periods
 
 
 @pytest.fixture(scope="module")

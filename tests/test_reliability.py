@@ -22,14 +22,9 @@ from carfollow.models.checkpoint import CheckpointError, load_checkpoint, load_p
 from carfollow.models.ddpg.config import DDPGConfig, check_config
 from carfollow.train import CONF_DIR, resolve_drivers, run
 
-from .test_sweep import LAUNCHER, alive
-from .test_train_config import compose_train, tiny_dataset
+from .helpers import LAUNCHER, TINY_DDPG, alive, compose_train, tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_DDPG = ["model.replay_start=30", "model.batch_size=8", "model.buffer_size=100", "model.hidden=8",
-             "model.noise_block=64"]
-
-
 def make_periods(scale: float = 1.0, t0: float = 0.0) -> list[Period]:
     rng = np.random.default_rng(0)
     out = []
@@ -100,13 +95,13 @@ def test_interrupted_job_refuses_to_resume_on_changed_data(tmp_path):
 
 
 @pytest.mark.slow
-def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path):
+def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path, tiny_data):
     """The pipeline's own idea of a job's fingerprint (composed in-process) is the one the job
     records when launched by the sweep (a subprocess)."""
     from carfollow.experiments import sweep
     from carfollow.reproduce import _job_current
 
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         rcfg = compose(config_name="reproduce", overrides=["experiment=tiny", "data=custom", f"data.path={data}",
                                                             f"paths.root={tmp_path}", "models=[zero]"])
@@ -159,12 +154,12 @@ def test_csv_round_trip_keeps_epoch_times(tmp_path):
         assert np.array_equal(a.v_leader, b.v_leader) and np.array_equal(a.spacing, b.spacing)
 
 
-def test_describe_figure_refuses_an_existing_file(tmp_path, capsys, monkeypatch):
+def test_describe_figure_refuses_an_existing_file(tmp_path, tiny_data, capsys, monkeypatch):
     from carfollow import stats
     from carfollow.describe import main
 
     monkeypatch.setattr(stats, "figure3", lambda ds, styles, out, **k: Path(out).write_bytes(b"\x89PNG new"))
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     fig = tmp_path / "fig.png"
     fig.write_bytes(b"mine")
     assert main([str(data), "--figure", str(fig)]) == 2
@@ -173,10 +168,10 @@ def test_describe_figure_refuses_an_existing_file(tmp_path, capsys, monkeypatch)
     assert fig.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_reproduce_refuses_a_folder_with_another_runs_report(tmp_path):
+def test_reproduce_refuses_a_folder_with_another_runs_report(tmp_path, tiny_data):
     from carfollow.reproduce import check_folder, claim_folder
 
-    data = tiny_dataset(tmp_path)
+    data = tiny_data
     out = tmp_path / "out"
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name="reproduce", overrides=["experiment=tiny", "data=custom", f"data.path={data}",
@@ -283,8 +278,8 @@ def test_kill_9_of_the_pipeline_ends_its_sweep(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_on_train_records_the_fit_time(tmp_path):
-    data = tiny_dataset(tmp_path)
+def test_sigterm_on_train_records_the_fit_time(tmp_path, tiny_data):
+    data = tiny_data
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "carfollow.train", "model=ddpg_v", "data=custom", f"data.path={data}",
            f"paths.root={out}", "driver=a", "progress=false", "model.episodes=500", *TINY_DDPG]

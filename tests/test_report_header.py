@@ -10,7 +10,7 @@ from carfollow.report.writer import figure6_model, what_ran_md
 from carfollow.reproduce import what_ran
 from carfollow.train import CONF_DIR
 
-from .test_data import consistent_period
+from .helpers import consistent_period
 
 
 def _ds() -> Dataset:

@@ -121,7 +121,7 @@ def test_validate_stage_keeps_each_seeds_diagnostics_for_the_bounds_list(tmp_pat
     from carfollow.data.dataset import Dataset
     from carfollow.reproduce import validate_stage
 
-    from .test_idm import known_idm_periods
+    from .helpers import known_idm_periods
 
     ds = Dataset(known_idm_periods(n_periods=2, driver="pooled"))
     score = {"spacing_rmspe": 0.2, "speed_rmspe": 0.05, "collisions": 0, "periods": 1}

@@ -12,23 +12,12 @@ from carfollow.models.nets import generators
 from carfollow.models.rnn import RNNConfig, RNNNet, RNNPolicy, clip_per_model, fit, spacing_loss, train_rnns
 from carfollow.sim import simulate
 
-from .helpers import LinearLaw, leader_profile
-
-
-def periods(n_periods, seed, driver="d", n=150):
-    rng = np.random.default_rng(seed)
-    stubs = []
-    for i in range(n_periods):
-        v = leader_profile(rng, n)
-        stubs.append(Period(driver, f"p{i}", "calibration", v, np.full(n, v[0]), np.full(n, 5 + 1.5 * v[0] + rng.uniform(-3, 5))))
-    roll = simulate(LinearLaw(), PeriodBatch.from_periods(stubs, dtype=torch.float64))
-    return [replace(p, v_follower=roll.speed[0, i].numpy().copy(), spacing=roll.spacing[0, i].numpy().copy())
-            for i, p in enumerate(stubs)]
+from .helpers import Law, leader_profile, linear_law_periods
 
 
 def test_gradient_flows_through_the_simulated_trajectory():
     net = RNNNet(2, 8, generators([0, 1]))
-    batch = PeriodBatch.stack([periods(2, 0, n=40), periods(2, 1, n=40)])
+    batch = PeriodBatch.stack([linear_law_periods(2, 0, n=40), linear_law_periods(2, 1, n=40)])
     roll = simulate(RNNPolicy(net, 3.0), batch, n_models=2, grad=True)
     loss = spacing_loss(roll, 0.1)
     assert loss.shape == (2,)
@@ -48,7 +37,7 @@ def test_per_model_clipping_leaves_each_model_its_own_scale():
 
 
 def test_training_lowers_the_spacing_loss():
-    data = periods(6, seed=3)
+    data = linear_law_periods(6, seed=3)
     cfg = RNNConfig(hidden=16, epochs=25, batch_periods=3, lr=3e-3)
     net0 = RNNNet(1, 16, generators([7]))
     batch = PeriodBatch.from_periods(data)
@@ -60,7 +49,7 @@ def test_training_lowers_the_spacing_loss():
 
 
 def test_fit_is_reproducible_and_round_trips(tmp_path):
-    data = Dataset(periods(4, 4, "a", n=60) + periods(4, 5, "b", n=70))
+    data = Dataset(linear_law_periods(4, 4, "a", n=60) + linear_law_periods(4, 5, "b", n=70))
     cfg = RNNConfig(hidden=8, epochs=3, batch_periods=2)
 
     def run(out):
@@ -78,23 +67,6 @@ def test_fit_is_reproducible_and_round_trips(tmp_path):
     roll = simulate(policy, PeriodBatch.from_periods(data.select("a").periods))
     assert torch.isfinite(roll.spacing).all() and roll.acceleration.abs().max() <= 3.0
     assert any((tmp_path / "one" / "tb" / "b").iterdir())
-
-
-class Law:
-    """a = k_dv dv + k_s (S - h v - s0), clipped to +-2.5 (a sign flip makes an unfollowable driver)."""
-
-    history = 1
-
-    def __init__(self, k_dv, k_s, h=1.5, s0=5.0):
-        self.k = (k_dv, k_s, h, s0)
-
-    def initial_memory(self, batch_shape, like):
-        return None
-
-    def act(self, states, memory):
-        v, dv, S = states[..., -1, 0], states[..., -1, 1], states[..., -1, 2]
-        k_dv, k_s, h, s0 = self.k
-        return (k_dv * dv + k_s * (S - h * v - s0)).clamp(-2.5, 2.5), None
 
 
 def law_periods(n_periods, seed, split, first, law, n=150):

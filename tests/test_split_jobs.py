@@ -11,8 +11,7 @@ from carfollow.errors import ConfigError
 from carfollow.experiments import sweep
 from carfollow.train import run
 
-from .test_hostile_inputs import periods_of, train, write_csv
-from .test_reliability import TINY_DDPG
+from .helpers import TINY_DDPG, compose_custom, periods_of, write_csv
 
 MODELS = {"ddpg_v": ["model=ddpg_v", "model.episodes=2", *TINY_DDPG], "nna": ["model=nna", "model.epochs=3"],
           "rnn": ["model=rnn", "model.epochs=2"]}
@@ -21,10 +20,10 @@ MODELS = {"ddpg_v": ["model=ddpg_v", "model.episodes=2", *TINY_DDPG], "nna": ["m
 @pytest.mark.parametrize("model", sorted(MODELS))
 def test_blocks_of_drivers_equal_the_unsplit_job(tmp_path, model):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b", "c"], gaps=[12.0, 15.0, 20.0]))
-    whole = run(train(data, tmp_path / "runs", *MODELS[model]), tmp_path / "whole")
+    whole = run(compose_custom(data, tmp_path / "runs", *MODELS[model]), tmp_path / "whole")
     parts = {}
     for block in range(2):  # drivers a, b | c
-        got = run(train(data, tmp_path / "runs", *MODELS[model], "drivers_per_job=2", f"driver_block={block}"),
+        got = run(compose_custom(data, tmp_path / "runs", *MODELS[model], "drivers_per_job=2", f"driver_block={block}"),
                   tmp_path / f"block{block}")
         parts.update(got["drivers"])
     assert list(parts) == ["a", "b", "c"]
@@ -40,14 +39,14 @@ def test_blocks_of_drivers_equal_the_unsplit_job(tmp_path, model):
 def test_a_block_past_the_last_driver_or_with_one_driver_is_an_error(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b", "c"]))
     with pytest.raises(ConfigError, match=r"driver_block=2: 3 drivers in blocks of 2 are blocks 0\.\.1"):
-        run(train(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver_block=2"), tmp_path / "x")
+        run(compose_custom(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver_block=2"), tmp_path / "x")
     with pytest.raises(ConfigError, match="splits driver=all into blocks"):
-        run(train(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver=a"), tmp_path / "y")
+        run(compose_custom(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver=a"), tmp_path / "y")
 
 
 def test_job_folders_of_blocks_follow_the_train_config(tmp_path):
     data = write_csv(tmp_path / "d.csv", periods_of(["a", "b", "c"]))
-    cfg = train(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver_block=1")
+    cfg = compose_custom(data, tmp_path / "runs", "model=zero", "drivers_per_job=2", "driver_block=1")
     from hydra import compose, initialize_config_dir
 
     from carfollow.train import CONF_DIR

@@ -5,27 +5,12 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from carfollow.experiments.sweep import run_in_group
 
-# a stand-in for the launcher: it starts a worker that would run for two minutes (and, with
-# "stubborn", ignores SIGTERM), then waits; the worker writes its pid once it is set up
-WORKER = ("import os, signal, sys, time\n"
-          "if sys.argv[2] == 'stubborn': signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-          "open(sys.argv[1], 'w').write(str(os.getpid())); time.sleep(120)")
-LAUNCHER = ("import subprocess, sys, time; "
-            f"subprocess.Popen([sys.executable, '-c', {WORKER!r}, sys.argv[1], sys.argv[2]]); time.sleep(120)")
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
-        return False
-    return state != "Z"
+from .helpers import LAUNCHER, alive
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

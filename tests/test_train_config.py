@@ -7,34 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from carfollow.data import Dataset, Period
-from carfollow.train import CONF_DIR, resolve_drivers, run
+from carfollow.train import resolve_drivers, run
+
+from .helpers import compose_train
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def tiny_dataset(path: Path) -> Path:
-    rng = np.random.default_rng(0)
-    periods = []
-    for d in ("a", "b"):
-        for i in range(4):
-            n = 60
-            vl = np.clip(10 + np.cumsum(rng.normal(0, 0.05, n)), 0, None)
-            v = vl.copy()
-            periods.append(Period(d, f"p{i}", "calibration" if i < 3 else "validation", vl, v, np.full(n, 15.0)))
-    return Dataset(periods).save(path / "tiny.parquet")
-
-
-def compose_train(overrides):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config_name="train", overrides=overrides)
-
-
-def test_compose_and_run_in_tmp_path(tmp_path):
-    data = tiny_dataset(tmp_path)
+def test_compose_and_run_in_tmp_path(tmp_path, tiny_data):
+    data = tiny_data
     cfg = compose_train(["model=zero", "data=custom", f"data.path={data}", f"paths.root={tmp_path}/runs", "driver=all"])
     out = tmp_path / "runs" / "job"
     result = run(cfg, out)
@@ -64,8 +48,8 @@ def test_driver_resolution(tmp_path):
         resolve_drivers(ds, "w")
 
 
-def test_cli_writes_only_below_paths_root(tmp_path):
-    data = tiny_dataset(tmp_path)
+def test_cli_writes_only_below_paths_root(tmp_path, tiny_data):
+    data = tiny_data
     cwd = tmp_path / "cwd"
     cwd.mkdir()
     cmd = [sys.executable, "-m", "carfollow.train", "model=zero", "data=custom", f"data.path={data}",
