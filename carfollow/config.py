@@ -137,7 +137,19 @@ class TrainConfig:
     kind-specific settings (the reproduce profiles use it). Unknown keys are errors."""
 
 
-DEFAULT_MODELS = ["ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt", "idm", "rnn", "loess", "nna", "nna_rt"]
+def default_models() -> list[str]:
+    """The model configs the paper's run fits: every kind's :attr:`~carfollow.models.ModelKind.models`,
+    in kind order (ddpg_s, ddpg_v, ddpg_vrt, ddpg_srt, idm, rnn, loess, nna, nna_rt)."""
+    from .models import all_kinds
+
+    return [m for kind in all_kinds() for m in kind.models]
+
+
+def per_driver_kinds() -> list[str]:
+    """The kinds fitted one job per driver: those not :attr:`~carfollow.models.ModelKind.batched`."""
+    from .models import all_kinds
+
+    return [kind.kind for kind in all_kinds() if not kind.batched]
 
 
 @dataclass
@@ -162,13 +174,14 @@ class ReproduceConfig:
     """What the profile runs, printed at the top of the report."""
     paths: PathsConfig = field(default_factory=PathsConfig)
     data: DataConfig = field(default_factory=DataConfig)
-    models: list[str] = field(default_factory=lambda: list(DEFAULT_MODELS))
+    models: list[str] = field(default_factory=default_models)
     """Model configs (conf/model/*.yaml) to calibrate and compare."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """Model settings per kind for every calibration job, e.g. ``{ddpg: {episodes: 8}}`` (passed
     to ``carfollow.train`` as ``tweaks``)."""
-    job_per_driver: list[str] = field(default_factory=lambda: ["idm", "loess"])
-    """Kinds swept as one job per driver (the others train all drivers batched, ``driver=all``)."""
+    job_per_driver: list[str] = field(default_factory=per_driver_kinds)
+    """Kinds swept as one job per driver (the others train all drivers batched, ``driver=all``);
+    by default the kinds that declare ``batched=False`` (IDM, Loess)."""
     launcher: str = "local"
     """Hydra launcher of the calibration sweeps: local (joblib), basic, submitit_local, slurm."""
     launcher_args: list[str] = field(default_factory=list)
@@ -380,4 +393,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="data", name="schema", node=DataConfig)
     for kind in KINDS.values():
         cs.store(group="model", name=f"{kind.kind}_schema", node=kind.config)
+        for name, settings in kind.configs.items():  # a kind of another package: its model configs
+            cs.store(group="model", name=name, node=OmegaConf.merge(OmegaConf.structured(kind.config),
+                                                                    {"kind": kind.kind, "name": name, **settings}))
     return cs

@@ -39,16 +39,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
 from . import fingerprint as fp
+from .analysis.comparison import comparison_stage
 from .config import register_configs, reject_unknown_keys
 from .data.dataset import Dataset
-from .data.source import dataset_from_config
 from .errors import ConfigError, JobRefused, full_errors, reported
-from .experiments import adaptivity, sweep, validation
-from .experiments.comparison import comparison_stage
-from .experiments.floors import floors_stage
 from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_atomic
 from .models import get_kind
-from .models.checkpoint import fingerprint, fit_key
+from .models.checkpoint import content_hash, fit_key
+from .models.registry import label, resolve
+from .pipeline import adaptivity, sweep, validation
+from .pipeline.floors import floors_stage
+from .pipeline.source import dataset_from_config
 from .runtime import prepare_process, resolve_device
 from .train import CONF_DIR, job_fingerprint
 
@@ -56,8 +57,12 @@ log = logging.getLogger("carfollow.reproduce")
 
 
 def model_kind(model_name: str) -> str:
-    cfg = OmegaConf.load(Path(CONF_DIR) / "model" / f"{model_name}.yaml")
-    return cfg.get("kind") or model_name
+    """The kind of a model config: its YAML in conf/model/, or the ConfigStore node a kind
+    registered (:attr:`~carfollow.models.ModelKind.configs`)."""
+    path = Path(CONF_DIR) / "model" / f"{model_name}.yaml"
+    if path.exists():
+        return OmegaConf.load(path).get("kind") or model_name
+    return str(_compose_train([f"model={model_name}"]).model.kind)
 
 
 def describe_stage(ds: Dataset, out: Path) -> dict:
@@ -189,8 +194,6 @@ def what_ran(cfg: DictConfig, ds: Dataset, adaptivity_ran: bool = True) -> dict:
            "seeds": [int(s) for s in cfg.seeds], "selection_holdout": float(cfg.selection_holdout), "models": models,
            "adaptivity": None}
     if adaptivity_ran:
-        from .report.figures import label
-
         out["adaptivity"] = {"model": cfg.adaptivity.model, "model_label": label(cfg.adaptivity.model),
                              "n_drivers": int(cfg.adaptivity.n_drivers), "episodes": int(cfg.adaptivity.episodes)}
     return out
@@ -210,7 +213,7 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
     data = fp.data_digest(ds.source)
     for model, entry in fitted.items():
         # the code that computes the inter-driver matrices: the validation module and the kind it loads
-        inputs = data + " " + fp.code_version(["carfollow.experiments.validation", *get_kind(entry["kind"]).modules])
+        inputs = data + " " + fp.code_version(["carfollow.pipeline.validation", *get_kind(entry["kind"]).modules])
         per_seed, by_checkpoints = {}, {}
         for seed, one in entry["per_seed"].items():
             key = fit_key(one["checkpoints"])
@@ -234,7 +237,7 @@ def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[
     code's fingerprint, part of the inter-driver matrices' key)."""
     drivers = ds.drivers
     # the models, the data they are scored on, and the code that scores them
-    key = fingerprint(entry["checkpoints"][d] for d in drivers) + " " + inputs if len(drivers) > 1 else ""
+    key = content_hash(entry["checkpoints"][d] for d in drivers) + " " + inputs if len(drivers) > 1 else ""
     inter = None
     if path.exists() and key:
         inter = dict(np.load(path))
@@ -272,36 +275,9 @@ def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[
         res["collisions"]["inter_periods"] = int(inter["periods"][off].sum())
         if len(set(styles.values())) == 2:
             res["table4"] = validation.table4(inter["spacing_rmspe"], drivers, styles)
-    if kind == "ddpg":
-        res["selection"] = selection_rules(entry["checkpoints"])
+    for key, ref in get_kind(kind).extra_results.items():
+        res[key] = resolve(ref)(entry["checkpoints"])
     return res
-
-
-def selection_rules(checkpoints: dict[str, str]) -> dict[str, dict]:
-    """For each DDPG model-selection rule, the validation error of the episode it picks per driver
-    (``drivers``: {driver: {episode, spacing_rmspe, speed_rmspe}}) and its mean over drivers (read
-    from the training history in each policy checkpoint: every rule is tracked in the same run)."""
-    from .models import load_checkpoint
-    from .report.uncertainty import mean_ci
-
-    per_rule: dict[str, dict[str, dict]] = {}
-    kept_rule = None
-    for driver, path in checkpoints.items():
-        payload = load_checkpoint(path)
-        history, sel = payload["history"], payload["selection"]
-        kept_rule = sel["rule"]
-        for rule, ep in sel["choices"].items():
-            if ep and "validation" in history[ep - 1]:
-                v = history[ep - 1]["validation"]
-                per_rule.setdefault(rule, {})[driver] = {"episode": ep, "spacing_rmspe": v["spacing_rmspe"],
-                                                         "speed_rmspe": v["speed_rmspe"]}
-    out = {}
-    for rule, rows in per_rule.items():
-        out[rule] = {k: float(np.mean([r[k] for r in rows.values()])) for k in ("spacing_rmspe", "speed_rmspe", "episode")}
-        out[rule]["kept"] = rule == kept_rule
-        out[rule]["drivers"] = rows
-        out[rule]["ci"] = {k: mean_ci([r[k] for r in rows.values()]) for k in ("spacing_rmspe", "speed_rmspe")}
-    return out
 
 
 def versions() -> dict[str, str]:
@@ -411,11 +387,13 @@ def _stages(cfg: DictConfig, out: Path) -> dict:
     fitted = stages.run("calibrate", calibrate_stage, cfg, ds, runs)
     models = stages.run("validate", validate_stage, ds, fitted, out, styles)
     first_seed = int(cfg.seeds[0]) if "seeds" in cfg else int(cfg.seed)  # the bootstrap's and the oracle's noise seed
-    # a run that fits the zero model shows it once, as a model
-    floors = stages.run("floors", floors_stage, ds, first_seed, zero=not any(m["kind"] == "zero" for m in models.values()))
+    # a run that fits a kind standing for a reference row (zero) shows it once, as a model
+    shown = {get_kind(m["kind"]).reference for m in models.values()}
+    floors = stages.run("floors", floors_stage, ds, first_seed, zero="zero_acceleration" not in shown)
     comparison = stages.run("compare", comparison_stage, ds, models, floors, first_seed, styles)
     adapt = None
-    if cfg.adaptivity.model in fitted and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0:
+    if (cfg.adaptivity.model in fitted and get_kind(fitted[cfg.adaptivity.model]["kind"]).adaptive
+            and len(ds.drivers) >= 3 and cfg.adaptivity.n_drivers > 0):
         # on the first seed's agents (fitted[...]["checkpoints"]), drawn and retrained with it
         adapt = stages.run("adapt", adaptivity.run_adaptivity, ds, fitted[cfg.adaptivity.model],
                            cfg.adaptivity, cfg.seeds[0], out / "stages" / "adaptivity", runs / "tensorboard-adaptivity",

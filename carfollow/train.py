@@ -35,11 +35,11 @@ from omegaconf import DictConfig, OmegaConf
 from . import fingerprint
 from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
-from .data.source import data_path, dataset_from_config
 from .errors import ConfigError, reported
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
 from .models import KINDS, FitTask, get_kind, load_checkpoint, load_policy
 from .models.checkpoint import check_owner
+from .pipeline.source import data_path, dataset_from_config
 from .runtime import ended_with_parent, prepare_process, resolve_device
 from .sim.scoring import score_policy
 
@@ -273,13 +273,6 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     write_atomic(out_dir / "fingerprint.json", json.dumps({**fp, "metrics_sha1": fingerprint.text_sha1(text)}, indent=1))
     write_atomic(metrics_path, text)  # written last: its presence means the job finished
     return result
-
-
-def per_seed_results(metrics: dict) -> dict[int, dict]:
-    """A job's ``metrics.json`` as ``{seed: one-seed result}``, for one seed or several."""
-    if "per_seed" in metrics:
-        return {int(s): r for s, r in metrics["per_seed"].items()}
-    return {int(metrics["seed"]): metrics}
 
 
 register_configs()

@@ -80,7 +80,7 @@ def probe(model: str, args) -> dict:
                  f"paths.root={args.root}", "progress=false", f"threads={args.threads}",
                  f"model.episodes={args.episodes}", "model.max_agents_per_batch=60", "force=true", *args.set]
     cfg = compose(overrides)
-    from carfollow.data.source import dataset_from_config
+    from carfollow.pipeline.source import dataset_from_config
 
     dataset_from_config(cfg.data)  # generated once, before the clock runs
     out = Path(args.root) / "probe" / model

@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from carfollow.models.checkpoint import load_policy  # noqa: E402
+from carfollow.models import load_policy  # noqa: E402
 from carfollow.models.idm import PARAM_NAMES, IDMPolicy  # noqa: E402
 from carfollow.sim.simulator import simulate  # noqa: E402
 from carfollow.sumo import sumo_ring_idm  # noqa: E402

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
+from carfollow.analysis import uncertainty as U
+from carfollow.analysis.comparison import comparison_stage, per_seed
 from carfollow.data import Dataset
-from carfollow.experiments.comparison import comparison_stage, per_seed
-from carfollow.experiments.floors import floors_stage
 from carfollow.models.checkpoint import save_checkpoint
-from carfollow.report import uncertainty as U
+from carfollow.pipeline.floors import floors_stage
 from carfollow.report.writer import conclusions, headline_md, paired_md
 
 from .test_data import consistent_period
@@ -115,7 +115,7 @@ def test_a_pair_whose_pooled_value_and_per_period_test_disagree_says_so(tmp_path
 
 
 def test_summaries_leave_undefined_values_out():
-    from carfollow.experiments.validation import inter_summary, intra_summary
+    from carfollow.pipeline.validation import inter_summary, intra_summary
 
     per_driver = {"a": {"validation": {"speed_rmspe": 0.1}}, "b": {"validation": {"speed_rmspe": float("nan")}},
                   "c": {"validation": {"speed_rmspe": 0.3}}}

@@ -7,7 +7,7 @@ import torch
 
 from carfollow.data import load_dataset
 from carfollow.data.dataset import PeriodBatch
-from carfollow.experiments.floors import floors_stage
+from carfollow.pipeline.floors import floors_stage
 from carfollow.sim.scoring import score_stacked
 from carfollow.sim.simulator import simulate
 from data_synth import GeneratorConfig, write

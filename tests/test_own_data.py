@@ -17,9 +17,9 @@ from omegaconf import OmegaConf
 
 from carfollow.config import custom_data_name
 from carfollow.data import Dataset, Period
-from carfollow.data.source import dataset_from_config
-from carfollow.experiments.sweep import Job, collect, tweaks_override
 from carfollow.models import load_checkpoint
+from carfollow.pipeline.source import dataset_from_config
+from carfollow.pipeline.sweep import Job, collect, tweaks_override
 from carfollow.train import CONF_DIR, run
 
 ROOT = Path(__file__).resolve().parents[1]

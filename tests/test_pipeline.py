@@ -10,9 +10,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from carfollow.data.source import dataset_from_config
-from carfollow.experiments.adaptivity import run_adaptivity
 from carfollow.models import load_checkpoint, load_policy
+from carfollow.pipeline.adaptivity import run_adaptivity
+from carfollow.pipeline.source import dataset_from_config
 from carfollow.reproduce import run as reproduce
 from carfollow.sim.scoring import score_policy
 from carfollow.train import CONF_DIR

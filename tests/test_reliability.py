@@ -18,7 +18,8 @@ from omegaconf import OmegaConf
 from carfollow.data import Dataset, Period, load_dataset
 from carfollow.data.validate import DataError, ValidationOptions
 from carfollow.ledger import exclusive
-from carfollow.models.checkpoint import CheckpointError, load_checkpoint, load_policy, save_checkpoint
+from carfollow.models import load_policy
+from carfollow.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from carfollow.models.ddpg.config import DDPGConfig, check_config
 from carfollow.train import CONF_DIR, resolve_drivers, run
 
@@ -103,7 +104,7 @@ def test_interrupted_job_refuses_to_resume_on_changed_data(tmp_path):
 def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path):
     """The pipeline's own idea of a job's fingerprint (composed in-process) is the one the job
     records when launched by the sweep (a subprocess)."""
-    from carfollow.experiments import sweep
+    from carfollow.pipeline import sweep
     from carfollow.reproduce import _job_current
 
     data = tiny_dataset(tmp_path)
@@ -267,7 +268,7 @@ def test_two_jobs_cannot_share_a_folder(tmp_path):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_kill_9_of_the_pipeline_ends_its_sweep(tmp_path):
     pidfile = tmp_path / "worker.pid"
-    parent = ("import sys\nfrom carfollow.experiments.sweep import run_in_group\n"
+    parent = ("import sys\nfrom carfollow.pipeline.sweep import run_in_group\n"
               f"run_in_group([sys.executable, '-c', {LAUNCHER!r}, sys.argv[1], 'stubborn'], grace=0.5)\n")
     proc = subprocess.Popen([sys.executable, "-c", parent, str(pidfile)], cwd=ROOT)
     deadline = time.time() + 60

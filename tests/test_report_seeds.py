@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from matplotlib.container import BarContainer
 
-from carfollow.report import seeds as S
+from carfollow.analysis import seeds as S
 from carfollow.report.figures import _seed_range, fig7_errors, floor_label
 from carfollow.report.writer import bounds_md, collisions_md, selection_md
 

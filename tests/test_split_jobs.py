@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from carfollow.errors import ConfigError
-from carfollow.experiments import sweep
+from carfollow.pipeline import sweep
 from carfollow.train import run
 
 from .test_hostile_inputs import periods_of, train, write_csv

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from carfollow.data.dataset import Period, PeriodBatch
-from carfollow.models.checkpoint import load_policy, save_checkpoint
+from carfollow.models import load_policy, save_checkpoint
 from carfollow.models.idm import PARAM_NAMES, IDMPolicy
 from carfollow.models.nets import BatchedMLP, generators
 from carfollow.models.rnn import RNNNet

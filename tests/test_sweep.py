@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from carfollow.experiments.sweep import run_in_group
+from carfollow.pipeline.sweep import run_in_group
 
 # a stand-in for the launcher: it starts a worker that would run for two minutes (and, with
 # "stubborn", ignores SIGTERM), then waits; the worker writes its pid once it is set up

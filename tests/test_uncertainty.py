@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from carfollow.report import uncertainty as U
+from carfollow.analysis import uncertainty as U
 
 
 def test_mean_ci_is_scipys_bca_bootstrap_over_drivers_seeded():

@@ -1,10 +1,12 @@
-"""Turn the ``data`` config group into a dataset: generate, load, pool and trim."""
+"""Turn the ``data`` config group into a dataset once its file is there: load, pool and trim.
+
+Generating the synthetic drivers first, when the group names them and they are missing, is the
+pipeline's (:mod:`carfollow.pipeline.source`): the generator builds on the simulator, above
+this layer."""
 
 from __future__ import annotations
 
 import logging
-import os
-import shutil
 from pathlib import Path
 
 from .adapters import load_dataset
@@ -12,29 +14,6 @@ from .dataset import Dataset
 from .validate import ValidationOptions
 
 log = logging.getLogger(__name__)
-
-
-def ensure_synthetic(path: Path, drivers: int, periods: int, calibration: int, seed: int) -> Path:
-    """Generate the synthetic drivers at ``path`` unless they are there already.
-
-    Parallel sweep jobs may race to generate the same dataset: each writes to its own temporary
-    folder and renames it into place; the loser discards its copy.
-    """
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    from data_synth import GeneratorConfig, write
-
-    log.info("generating synthetic drivers into %s", path)
-    write(GeneratorConfig(drivers=drivers, periods=periods, calibration=calibration, seed=seed), tmp, force=True)
-    try:
-        os.rename(tmp, path)
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if not path.exists():
-            raise
-    return path
 
 
 def trim(ds: Dataset, max_drivers: int = 0, max_periods: int = 0) -> Dataset:
@@ -55,22 +34,9 @@ def trim(ds: Dataset, max_drivers: int = 0, max_periods: int = 0) -> Dataset:
     return Dataset(keep, name=ds.name, source=ds.source, dt=ds.dt, meta=dict(ds.meta))
 
 
-def data_path(cfg) -> Path:
-    """The data the ``data`` group names, generated first when it is synthetic and missing.
-    An unset ``data.path`` (``data=custom`` without one) is an error naming the key."""
-    if not str(cfg.path or "").strip():
-        raise ValueError(f"data.path is not set: data={cfg.name} needs the file or folder of your data, "
-                         f"e.g. data={cfg.name} data.path=/path/to/dataset.parquet (docs/data.md)")
-    path = Path(cfg.path)
-    if cfg.generate:
-        s = cfg.synth
-        ensure_synthetic(path, s.drivers, s.periods, s.calibration, s.seed)
-    return path
-
-
-def dataset_from_config(cfg) -> Dataset:
-    """``cfg`` is the ``data`` group (a :class:`carfollow.config.DataConfig` or DictConfig)."""
-    path = data_path(cfg)
+def dataset_at(path: Path, cfg) -> Dataset:
+    """The dataset at ``path`` as the ``data`` group ``cfg`` reads it (format, validation, split,
+    pooling, trimming) and names it."""
     opts = ValidationOptions(resample=cfg.resample, check_units=cfg.check_units, consistency_tol=cfg.consistency_tol)
     ds = load_dataset(path, cfg.format, opts, split_seed=cfg.split_seed, calibration_fraction=cfg.calibration_fraction,
                       allow_pickle=cfg.allow_pickle)

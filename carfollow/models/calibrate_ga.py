@@ -36,7 +36,7 @@ from ..progress import RateLog
 from ..sim.metrics import squared_error_sum
 from ..sim.simulator import simulate
 from .checkpoint import save_checkpoint
-from .idm import PARAM_NAMES, IDMConfig, params_at_bounds, policy_from_config
+from .idm_law import PARAM_NAMES, IDMConfig, params_at_bounds, policy_from_config
 from .registry import FitTask, driver_seed
 
 log = logging.getLogger(__name__)

@@ -108,17 +108,7 @@ def check_owner(payload: dict[str, Any], expected: dict, path: str | Path = "") 
                               f"{_who(expected)}; move it away, or rerun with force=true to refit")
 
 
-def load_policy(path: str | Path):
-    """The ready-to-simulate policy stored in a checkpoint of any model kind."""
-    from .registry import get_kind
-
-    payload = load_checkpoint(path)
-    kind = get_kind(payload["kind"])
-    require_keys(payload, kind.required, path)
-    return kind.load(payload)
-
-
-def fingerprint(paths: Iterable[str | Path]) -> str:
+def content_hash(paths: Iterable[str | Path]) -> str:
     """A hash of the files' contents, in the given order: results derived from checkpoints store it,
     so that a model re-fitted since (same path, new weights) is scored again instead of reused."""
     h = hashlib.sha1()

@@ -238,5 +238,14 @@ def load(payload: dict) -> GridPolicy:
     return GridPolicy(s["values"], s["lower"].to(s["values"].dtype), s["upper"].to(s["values"].dtype))
 
 
+def stack(policies: list[GridPolicy]) -> GridPolicy | None:
+    first = policies[0]
+    if len({tuple(p.values.shape) for p in policies}) != 1 or first.n_models != 1:
+        return None
+    return GridPolicy(torch.cat([p.values for p in policies]), torch.cat([p.lower for p in policies]),
+                      torch.cat([p.upper for p in policies]))
+
+
 KIND = register(ModelKind("loess", LoessConfig, fit, load,
-                          required=("state.values", "state.lower", "state.upper", "state.axes"), uses_seed=False))
+                          required=("state.values", "state.lower", "state.upper", "state.axes"), uses_seed=False,
+                          labels={"loess": "Loess"}, models=("loess",), batched=False, policy=GridPolicy, stack=stack))

@@ -244,5 +244,17 @@ def load(payload: dict) -> MLPPolicy:
     return MLPPolicy(net, history, float(state["action_bound"]))
 
 
+def stack(policies: list[MLPPolicy]) -> MLPPolicy | None:
+    from .stacking import stack_mlps
+
+    first = policies[0]
+    if len({(p.history, p.bound) for p in policies}) != 1:
+        return None
+    net = stack_mlps([p.net for p in policies])
+    return None if net is None else MLPPolicy(net, first.history, first.bound)
+
+
 KIND = register(ModelKind("nna", NNaConfig, fit, load,
-                          required=("state.net", "state.history", "state.hidden", "state.action_bound"), fit_many=fit_many))
+                          required=("state.net", "state.history", "state.hidden", "state.action_bound"), fit_many=fit_many,
+                          labels={"nna": "NNa", "nna_rt": "NNaRT"}, models=("nna", "nna_rt"),
+                          reaction_time={"nna_rt": "nna"}, policy=MLPPolicy, stack=stack))

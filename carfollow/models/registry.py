@@ -1,8 +1,13 @@
 """How a model kind plugs into the package: its config schema, how it is fitted, how it loads.
 
 Every kind (``ddpg``, ``idm``, ``nna``, ``rnn``, ``loess``, ``zero``) registers one
-:class:`ModelKind`. The training entry point, the sweeps and the report only talk to this
-registry, so adding a model means adding one module.
+:class:`ModelKind`, which also says what the pipeline needs to know of it (its report labels,
+whether one job fits all drivers, its reaction-time variants, how its policies stack in closed
+loop, which extra results it adds, whether adaptivity applies). The training entry point, the
+sweeps, the analysis and the report only ask this registry, never test a kind's name or a
+policy's class, so adding a model means adding one module (and a conf/model YAML). Kinds are
+found in the built-in modules (:data:`carfollow.models.BUILTIN`) and in the ``carfollow.models``
+entry point group of any installed package (docs/models.md "Your own kind").
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -159,6 +164,44 @@ class ModelKind:
     uses_seed: bool = True
     """False for kinds whose fit does not depend on the seed (Loess, zero): a run with several
     seeds fits them once and reuses the fit for every seed."""
+    labels: Mapping[str, str] = field(default_factory=dict)
+    """Report names of the kind's model configs (``conf/model/<name>.yaml``'s ``name`` -> label,
+    ``{"ddpg_vrt": "DDPGvRT"}``); a model not listed is shown by its name."""
+    models: tuple[str, ...] = ()
+    """The kind's model configs the paper's run fits by default (``reproduce`` ``models``), in
+    report order; () adds none (the kind runs when a profile names its models)."""
+    batched: bool = True
+    """True: one job fits every driver (``driver=all``, or blocks of ``drivers_per_job``); False:
+    one job per driver (IDM, Loess), the default of ``reproduce``'s ``job_per_driver``."""
+    episodic: bool = False
+    """Fits by episodes (DDPG): its checkpoints hold a per-episode ``history`` (Figure 6)."""
+    reaction_time: Mapping[str, str] = field(default_factory=dict)
+    """Reaction-time variants and their base model (``{"ddpg_srt": "ddpg_s"}``): when both ran,
+    the comparison tests the variant against its base."""
+    policy: type | None = None
+    """The class of the policies ``load`` returns: how the closed loop finds the kind of a
+    policy to :attr:`stack` it."""
+    stack: Callable[[Sequence[Policy]], Policy | None] | None = None
+    """``stack(policies)``: several one-model policies of this kind (of :attr:`policy`'s class)
+    as one policy of M models, or None when they differ in shape or settings
+    (:func:`carfollow.models.stacking.stack`; the closed loop then calls each one by one). None:
+    never stacked."""
+    extra_results: Mapping[str, str] = field(default_factory=dict)
+    """Results the validate stage adds to each seed of the kind's models: key -> ``"module:function"``
+    taking ``{driver: checkpoint path}`` (DDPG: ``selection``, every model-selection rule's
+    validation error). Named, not imported, as they are built with the analysis layer above
+    the models."""
+    adaptive: bool = False
+    """Adaptivity (paper section 6.3: pre-trained agents retrained on other drivers) applies to
+    its models (DDPG)."""
+    configs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """Model configs the kind ships as Hydra ConfigStore nodes ``model/<name>`` (name -> settings
+    over the schema's defaults), so that ``model=<name>`` composes in every process without a YAML
+    in conf/model/: the way for a kind of another package (docs/models.md "Your own kind"). The
+    built-in kinds' configs are the YAMLs of conf/model/."""
+    reference: str | None = None
+    """The report's reference row the kind's models stand for (zero: ``zero_acceleration``): a run
+    that fits the kind shows it once, as a model."""
 
     @property
     def modules(self) -> list[str]:
@@ -177,8 +220,61 @@ KINDS: dict[str, ModelKind] = {}
 
 
 def register(kind: ModelKind) -> ModelKind:
+    other = KINDS.get(kind.kind)
+    if other is not None and other.fit.__module__ != kind.fit.__module__:
+        raise ValueError(f"model kind {kind.kind!r} is registered twice: by {other.fit.__module__} and by "
+                         f"{kind.fit.__module__}; rename one of them")
     KINDS[kind.kind] = kind
     return kind
+
+
+def all_kinds() -> list[ModelKind]:
+    """Every kind, the built-in ones first (in :data:`~carfollow.models.BUILTIN` order), then the
+    entry points'."""
+    from . import BUILTIN, load_all
+
+    load_all()
+    order = {f"{__package__}.{name}": i for i, name in enumerate(BUILTIN)}
+    return sorted(KINDS.values(), key=lambda k: order.get(k.fit.__module__, len(BUILTIN)))  # stable: the rest as registered
+
+
+def label(model: str) -> str:
+    """The report's name of a model config (:attr:`ModelKind.labels`), or the name itself."""
+    for kind in all_kinds():
+        if model in kind.labels:
+            return kind.labels[model]
+    return model
+
+
+def reaction_time_pairs() -> list[tuple[str, str]]:
+    """(variant, base) of every kind's reaction-time variants (:attr:`ModelKind.reaction_time`)."""
+    return [(rt, base) for kind in all_kinds() for rt, base in kind.reaction_time.items()]
+
+
+def kind_of_policy(policy) -> ModelKind | None:
+    """The kind whose :attr:`ModelKind.policy` is the class of ``policy``, or None."""
+    return next((k for k in all_kinds() if k.policy is not None and type(policy) is k.policy), None)
+
+
+def resolve(ref: str) -> Callable:
+    """The function a ``"module:function"`` reference names (:attr:`ModelKind.extra_results`)."""
+    import importlib
+
+    module, _, name = ref.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"{ref!r}: no function {name!r} in module {module!r} ({e})") from e
+
+
+def load_policy(path: str | Path) -> Policy:
+    """The ready-to-simulate policy stored in a checkpoint of any model kind."""
+    from .checkpoint import load_checkpoint, require_keys
+
+    payload = load_checkpoint(path)
+    kind = get_kind(payload["kind"])
+    require_keys(payload, kind.required, path)
+    return kind.load(payload)
 
 
 def get_kind(kind: str) -> ModelKind:

@@ -256,5 +256,15 @@ def load(payload: dict) -> RNNPolicy:
     return RNNPolicy(net, float(state["action_bound"]))
 
 
+def stack(policies: list[RNNPolicy]) -> RNNPolicy | None:
+    nets = [p.net for p in policies]
+    if len({p.bound for p in policies}) != 1 or len({n.hidden for n in nets}) != 1 or nets[0].n_models != 1:
+        return None
+    net = RNNNet(len(nets), nets[0].hidden, generators([0] * len(nets)))  # weights overwritten below
+    net.load_state_dict({k: torch.cat([n.state_dict()[k] for n in nets]) for k in nets[0].state_dict()})
+    return RNNPolicy(net.requires_grad_(False), policies[0].bound)
+
+
 KIND = register(ModelKind("rnn", RNNConfig, fit, load,
-                          required=("state.net", "state.hidden", "state.action_bound"), fit_many=fit_many))
+                          required=("state.net", "state.hidden", "state.action_bound"), fit_many=fit_many,
+                          labels={"rnn": "RNN"}, models=("rnn",), policy=RNNPolicy, stack=stack))

@@ -38,4 +38,5 @@ def fit(task: FitTask):
                        for d in todo}}
 
 
-KIND = register(ModelKind("zero", ZeroConfig, fit, lambda payload: ZeroPolicy(), uses_seed=False))
+KIND = register(ModelKind("zero", ZeroConfig, fit, lambda payload: ZeroPolicy(), uses_seed=False,
+                          labels={"zero": "Zero acc."}, policy=ZeroPolicy, reference="zero_acceleration"))

@@ -10,17 +10,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..analysis import seeds as S
 from ..data.dataset import Dataset, Period
-from ..experiments.validation import rollout_periods
-from . import seeds as S
+from ..models.registry import label as model_label
+from ..pipeline.validation import rollout_periods
 
-LABELS = {"ddpg_s": "DDPGs", "ddpg_v": "DDPGv", "ddpg_vrt": "DDPGvRT", "ddpg_srt": "DDPGsRT", "idm": "IDM",
-          "rnn": "RNN", "loess": "Loess", "nna": "NNa", "nna_rt": "NNaRT", "zero": "Zero acc."}
 COLORS = {"observed": "#1f77b4", "ddpg_vrt": "#d62728", "idm": "#2ca02c", "rnn": "#9467bd"}
 
 
 def label(model: str) -> str:
-    return LABELS.get(model, model)
+    """The report's name of a model (its kind's :attr:`~carfollow.models.ModelKind.labels`)."""
+    return model_label(model)
 
 
 def _interval(results: dict, model: str, level: str, metric: str) -> tuple[float, float, float]:

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+from ..analysis import seeds as S
+from ..analysis import uncertainty as U
+from ..analysis.uncertainty import mean_ci
 from ..data.dataset import Dataset
-from ..models import load_checkpoint
+from ..models import get_kind, load_checkpoint
 from . import figures as F
-from . import seeds as S
-from . import uncertainty as U
-from .uncertainty import mean_ci
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +57,21 @@ def training_payload(results: dict, model: str, driver: str) -> dict | None:
 FIGURE6_PREFERENCE = ("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt")
 
 
+def _episodic(entry: dict) -> bool:
+    """Whether a model's kind fits by episodes (Figure 6 draws their training curves)."""
+    try:
+        return get_kind(entry.get("kind") or "").episodic
+    except KeyError:  # a results.json of a kind not installed here
+        return False
+
+
 def figure6_model(results: dict, wanted: str | None) -> str | None:
     """The model whose training curves make Figure 6: ``wanted`` if it ran, else a DDPG variant
     that ran (None: no DDPG model ran, no Figure 6)."""
     models = results["models"]
     if wanted and wanted in models:
         return wanted
-    ddpg = [m for m in models if models[m].get("kind") == "ddpg"]
+    ddpg = [m for m in models if _episodic(models[m])]
     choice = next((m for m in FIGURE6_PREFERENCE if m in ddpg), ddpg[0] if ddpg else None)
     if wanted:
         log.warning("figure6_model=%s did not run; Figure 6 shows %s", wanted, choice or "nothing (no DDPG model ran)")
@@ -136,7 +144,7 @@ def table1_md(t1: dict) -> str:
 
 
 def _ci(c: dict | None, digits: int = 3, median: bool = False) -> str:
-    """``mean [low, high]`` of a :func:`carfollow.report.uncertainty.mean_ci` dict, with
+    """``mean [low, high]`` of a :func:`carfollow.analysis.uncertainty.mean_ci` dict, with
     ``; median m`` after it when ``median`` (and the dict has one)."""
     if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
         return "–"
@@ -647,7 +655,7 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
               selection_md(results), ""]
     if "fig6" in figs:
         lines += ["## Figure 6: training curves", "", f"![Figure 6]({figs['fig6']})", ""]
-    elif not any(r.get("kind") == "ddpg" for r in results["models"].values()):
+    elif not any(_episodic(r) for r in results["models"].values()):
         lines += ["## Figure 6: training curves", "", "_Not drawn: no DDPG model ran._", ""]
     if "fig8" in figs:
         lines += ["## Figure 8: a stable and a dynamic validation period", "", f"![Figure 8]({figs['fig8']})", ""]

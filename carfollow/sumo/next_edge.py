@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..models.idm import PARAM_NAMES, IDMPolicy
+from ..models.idm_law import PARAM_NAMES, IDMPolicy
 from ..sim.chain import Drivers, simulate_ring
 from ..sim.simulator import kinematic_step
 from .network import RING_EDGES

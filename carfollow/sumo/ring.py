@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..models.idm import PARAM_NAMES
+from ..models.idm_law import PARAM_NAMES
 from .network import ring_edges, ring_road
 from .session import simulation
 from .vtypes import LENGTH, SPEED_CAP, params_dict, write_vtypes

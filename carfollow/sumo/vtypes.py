@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from ..models.idm import PARAM_NAMES
+from ..models.idm_law import PARAM_NAMES
 
 #: package IDM parameter -> SUMO vType attribute (same SI units on both sides).
 SUMO_ATTRIBUTE = {"v0": "desiredMaxSpeed", "T": "tau", "a_max": "accel", "b_comf": "decel",

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..data.dataset import DT
 from ..ledger import write_atomic
-from ..models.checkpoint import load_checkpoint, load_policy
+from ..models import load_checkpoint, load_policy
 from ..runtime import prepare_process
 from ..sim.chain import Drivers, ring_start, simulate_ring
 from .mix import fundamental_figure, mix_experiment, summarize_mix
@@ -74,7 +74,7 @@ def _styles(cfg: DictConfig, results: dict | None) -> dict[str, str] | None:
         return dict(results["styles"])
     try:
         from .. import stats
-        from ..data.source import dataset_from_config
+        from ..pipeline.source import dataset_from_config
 
         return stats.kmeans_styles(dataset_from_config(cfg.data))
     except (FileNotFoundError, ValueError) as e:

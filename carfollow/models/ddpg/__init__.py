@@ -84,7 +84,22 @@ def load(payload: dict) -> DDPGPolicy:
     return DDPGPolicy(actor, net["history"], net["max_acc"], net.get("state_scale", None) or (10.0, 1.0, 20.0))
 
 
+def stack(policies: list[DDPGPolicy]) -> DDPGPolicy | None:
+    from ..stacking import stack_mlps
+
+    first = policies[0]
+    if len({(p.history, p.max_acc, p.state_scale) for p in policies}) != 1:
+        return None
+    net = stack_mlps([p.actor for p in policies])
+    return None if net is None else DDPGPolicy(net, first.history, first.max_acc, first.state_scale)
+
+
 KIND = register(ModelKind("ddpg", DDPGConfig, fit, load,
-                          required=("network.history", "network.max_acc", "state.actor"), fit_many=fit_many))
+                          required=("network.history", "network.max_acc", "state.actor"), fit_many=fit_many,
+                          labels={"ddpg_s": "DDPGs", "ddpg_v": "DDPGv", "ddpg_vrt": "DDPGvRT", "ddpg_srt": "DDPGsRT"},
+                          models=("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt"), episodic=True,
+                          reaction_time={"ddpg_srt": "ddpg_s"}, policy=DDPGPolicy, stack=stack,
+                          extra_results={"selection": "carfollow.analysis.selection_rules:selection_rules"},
+                          adaptive=True))
 
 __all__ = ["KIND", "BatchTrainer", "DDPGConfig", "DDPGPolicy", "fit", "fit_many", "load"]

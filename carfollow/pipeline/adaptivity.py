@@ -25,7 +25,7 @@ import numpy as np
 from .. import fingerprint as fp
 from ..data.dataset import Dataset
 from ..ledger import write_atomic
-from ..models.checkpoint import fingerprint, load_checkpoint
+from ..models.checkpoint import content_hash, load_checkpoint
 from ..models.ddpg.config import DDPGConfig
 from ..models.ddpg.networks import mlp_views
 from ..models.ddpg.trainer import BatchTrainer
@@ -176,7 +176,7 @@ def run_adaptivity(ds: Dataset, fitted: dict, cfg, seed: int, out: Path, log_dir
         _source_train_state_path(Path(checkpoints[s]), s) for s, _ in runs
         if "critic" not in load_checkpoint(checkpoints[s])}
     # and the data they retrain on, the seed, and the code (resumed states too must match these)
-    sources = " ".join([fingerprint(sorted(source_files)), fp.data_digest(ds.source), f"seed={seed}",
+    sources = " ".join([content_hash(sorted(source_files)), fp.data_digest(ds.source), f"seed={seed}",
                         fp.code_version([__name__])])
     if result_path.exists():
         saved = json.loads(result_path.read_text())

@@ -20,7 +20,6 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from ..config import driver_folder, seed_folder
-from ..train import per_seed_results
 
 log = logging.getLogger(__name__)
 
@@ -212,3 +211,10 @@ def collect(jobs: list[Job], runs: Path, data_name: str) -> dict[str, dict]:
         entry["diagnostics"] = first["diagnostics"]
         entry["fit_seconds_per_driver"] = entry["fit_seconds"] / max(len(entry["drivers"]), 1)
     return out
+
+
+def per_seed_results(metrics: dict) -> dict[int, dict]:
+    """A job's ``metrics.json`` as ``{seed: one-seed result}``, for one seed or several."""
+    if "per_seed" in metrics:
+        return {int(s): r for s, r in metrics["per_seed"].items()}
+    return {int(metrics["seed"]): metrics}

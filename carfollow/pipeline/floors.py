@@ -18,7 +18,7 @@ None of them is a proven lower bound on a model's error (a model can be closer t
 draw than the law is), so the report calls them references. Each row says what it is
 (``label``, ``what``) and has the same shape as a model's entry in results.json: ``intra`` (per
 driver, the validation metrics), ``inter`` (a driver's law on every period of every driver, both
-splits, as :func:`carfollow.experiments.validation.inter_driver`; for ``zero_acceleration`` every
+splits, as :func:`carfollow.pipeline.validation.inter_driver`; for ``zero_acceleration`` every
 row is the same) and, with one pooled driver, ``per_period`` (each validation period's spacing
 RMSPE, the paired unit). A noisy row's ``intra``, ``inter`` and ``per_period`` are the means over
 its draws (counts summed), ``intra_mean`` carries each draw's mean over drivers (``draws``).

@@ -3,13 +3,13 @@
 ``comparison_stage`` reads each model's per-seed results (``results["models"][m]["per_seed"]``
 when the run has several seeds; otherwise the single seed's top-level entries) and each noisy
 reference row's noise draws (``per_draw``, treated like seeds), averages each driver over the
-seeds, and computes with :mod:`carfollow.report.uncertainty`:
+seeds, and computes with :mod:`carfollow.analysis.uncertainty`:
 
 * ``ci[name][key]``: mean, median and 95 % bootstrap interval of ``intra_spacing_rmspe`` and
-  ``intra_speed_rmspe`` over drivers (:func:`~carfollow.report.uncertainty.mean_ci`), and of
+  ``intra_speed_rmspe`` over drivers (:func:`~carfollow.analysis.uncertainty.mean_ci`), and of
   ``inter_spacing_rmspe`` and ``inter_speed_rmspe`` from a two-way bootstrap of the
   seed-averaged inter-driver matrix (calibration and target drivers resampled together,
-  :func:`~carfollow.report.uncertainty.matrix_ci`);
+  :func:`~carfollow.analysis.uncertainty.matrix_ci`);
 * ``paired``: every pair of models (Wilcoxon signed-rank over drivers on the validation spacing
   RMSPE, Holm-corrected over all pairs), each row with the test's unit's mean and median
   difference, the difference of the headline's numbers (``headline_difference``) and
@@ -38,11 +38,12 @@ import numpy as np
 
 from ..data.dataset import Dataset, PeriodBatch
 from ..models import load_policy
-from ..report import seeds as S
-from ..report import uncertainty as U
-from ..report.seeds import per_seed
+from ..models.registry import reaction_time_pairs
 from ..sim.metrics import evaluate
 from ..sim.simulator import simulate
+from . import seeds as S
+from . import uncertainty as U
+from .seeds import per_seed
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +206,7 @@ def comparison_stage(ds: Dataset, models: dict[str, dict], floors: dict[str, dic
         row["verdict"] = U.verdict(adj, row["signed_rank_sum"])  # "better": intra lower than inter
     # a reaction-time variant against its base model (the paper's reason to drop DDPGsRT), one test each
     variants = {}
-    for rt, base in (("ddpg_srt", "ddpg_s"), ("nna_rt", "nna")):
+    for rt, base in reaction_time_pairs():
         if rt in models and base in models:
             row = U.paired_test(values[rt], values[base])
             row["verdict"] = U.verdict(row["p"], row["signed_rank_sum"])  # "worse": the RT variant is less accurate

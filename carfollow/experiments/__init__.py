@@ -1,1 +1,0 @@
-"""The paper's experiments (section 5-6) as pipeline stages: sweeps, validation, adaptivity."""
