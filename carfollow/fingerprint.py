@@ -118,13 +118,28 @@ def _source(name: str, root: Path) -> tuple[str, bytes]:
     return f"{PACKAGE_NAME}/{path.relative_to(root).as_posix()}", path.read_bytes()
 
 
+def _outside_source(name: str) -> tuple[str, bytes]:
+    """The source of a module of another package (found by the import system, not followed
+    further: its own imports are that package's business)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(name)
+    if spec is None or not spec.origin or not Path(spec.origin).is_file():
+        raise ModuleNotFoundError(f"{name}: no source file to fingerprint")
+    return f"{name.replace('.', '/')}.py", Path(spec.origin).read_bytes()
+
+
 def code(modules: Iterable[str], of: str, root: Path | None = None) -> dict:
     """The code part of a fingerprint for a result computed by ``modules`` (and what they
     import): ``{"of": of, "version": "<version>+<sha1 of their sources, 12 hex>", "modules":
     {"carfollow/<file>": <its sha1, 12 hex>}}``. ``of`` names what ran (a kind, a
     stage) for :func:`changes`; the per-file hashes let it name the files that changed."""
     root = PACKAGE if root is None else Path(root)
-    files = dict(_source(name, root) for name in closure(modules, root))
+    modules = list(modules)
+    # a kind of another package (a ``carfollow.models`` entry point): its own module's source
+    outside = [m for m in modules if m.partition(".")[0] != PACKAGE_NAME]
+    files = dict(_source(name, root) for name in closure([m for m in modules if m not in outside], root))
+    files.update(_outside_source(m) for m in outside)
     h = hashlib.sha1()
     for rel in sorted(files):
         h.update(rel.encode() + b"\0" + files[rel] + b"\0")

@@ -223,13 +223,15 @@ def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str])
             per_seed[seed] = by_checkpoints[key]
         first = per_seed[next(iter(per_seed))]
         res = {"kind": entry["kind"], "fit_seconds": entry["fit_seconds"], **first,
-               "per_seed": {str(s): {k: r[k] for k in PER_SEED_KEYS if k in r} for s, r in per_seed.items()}}
+               "per_seed": {str(s): {k: r[k] for k in (*PER_SEED_KEYS, *get_kind(entry["kind"]).extra_results) if k in r}
+                            for s, r in per_seed.items()}}
         results[model] = res
     return results
 
 
-#: What ``results["models"][m]["per_seed"][seed]`` holds (the contract the report's intervals read).
-PER_SEED_KEYS = ("intra", "calibration", "checkpoints", "diagnostics", "inter", "selection")
+#: What ``results["models"][m]["per_seed"][seed]`` holds (the contract the report's intervals read),
+#: with the kind's :attr:`~carfollow.models.ModelKind.extra_results` (DDPG's ``selection``).
+PER_SEED_KEYS = ("intra", "calibration", "checkpoints", "diagnostics", "inter")
 
 
 def _validate_one(ds: Dataset, kind: str, entry: dict, path: Path, styles: dict[str, str], inputs: str) -> dict:
