@@ -131,10 +131,11 @@ class TrainConfig:
     progress: bool = True
     """Show progress bars. Long stages (a DDPG episode, a GA, NNa/RNN training) also log their
     progress (done, rate, ETA) at most every 30 s whatever this says (:mod:`carfollow.progress`)."""
-    tweaks: str = ""
-    """Per-kind settings laid over the model config, as a YAML mapping, e.g.
-    ``'{ddpg: {episodes: 8}, idm: {runs: 3}}'``: lets one sweep over several model kinds carry
-    kind-specific settings (the reproduce profiles use it). Unknown keys are errors."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """Per-kind settings laid over the model config, e.g. ``++overrides={ddpg:{episodes:8},idm:{runs:3}}``
+    (``++``: Hydra replaces a mapping given whole only so)
+    (the same key as the reproduce profiles', which hand theirs to every job): lets one sweep over
+    several model kinds carry kind-specific settings. Unknown keys are errors."""
 
 
 def default_models() -> list[str]:
@@ -178,7 +179,7 @@ class ReproduceConfig:
     """Model configs (conf/model/*.yaml) to calibrate and compare."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """Model settings per kind for every calibration job, e.g. ``{ddpg: {episodes: 8}}`` (passed
-    to ``carfollow.train`` as ``tweaks``)."""
+    to every ``carfollow.train`` job as its own ``overrides``, one typed Hydra mapping)."""
     job_per_driver: list[str] = field(default_factory=per_driver_kinds)
     """Kinds swept as one job per driver (the others train all drivers batched, ``driver=all``);
     by default the kinds that declare ``batched=False`` (IDM, Loess)."""

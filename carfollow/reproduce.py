@@ -118,12 +118,7 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
                      len(pending))
         if todo:
             # redo_changed: a job of other inputs (data, settings, code) is redone, a matching one reused
-            commands.append(sweep.sweep_command(
-                sorted({j.model for j in todo}, key=list(cfg.models).index), sorted({j.driver for j in todo}, key=_natural),
-                sorted({s for j in todo for s in j.seeds}, key=seeds.index), runs, cfg.data, cfg.launcher, cfg.overrides,
-                cfg.threads, cfg.progress, extra=[*cfg.launcher_args, "redo_changed=true"], together=together,
-                selection_holdout=cfg.selection_holdout, drivers_per_job=split,
-                blocks=tuple(sorted({j.block for j in todo}))))
+            commands.append(sweep.sweep_command(todo, cfg, runs, extra=["redo_changed=true"]))
     env = sweep.sweep_env(cfg.threads)
     if cfg.launcher in CLUSTER_LAUNCHERS:
         sweep.run_in_groups(commands, env)
@@ -151,11 +146,7 @@ def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
     if edited:
         log.warning("%s: %s; the job is redone", path.parent, edited)
         return False
-    overrides = [f"model={job.model}", f"driver={job.driver}", *job.block_overrides(),
-                 *sweep.seed_overrides(job.seeds, together=True),
-                 f"selection_holdout={float(cfg.selection_holdout)}", *sweep.data_overrides(cfg.data),
-                 sweep.tweaks_override(cfg.overrides), *(a for a in cfg.launcher_args if not a.startswith("hydra"))]
-    changed = fp.changes(read_ledger(path, {}).get("fingerprint"), job_fingerprint(_compose_train(overrides)))
+    changed = fp.changes(read_ledger(path, {}).get("fingerprint"), job_fingerprint(_compose_train(job.overrides(cfg))))
     if changed:
         log.info("%s: computed from other inputs, to redo (%s)", path.parent, "; ".join(changed))
     return not changed
@@ -186,7 +177,7 @@ def what_ran(cfg: DictConfig, ds: Dataset, adaptivity_ran: bool = True) -> dict:
 
     models = {}
     for m in cfg.models:
-        job = _compose_train([f"model={m}", sweep.tweaks_override(cfg.overrides), *sweep.data_overrides(cfg.data)])
+        job = _compose_train([f"model={m}", sweep.kind_overrides(cfg.overrides), *sweep.data_overrides(cfg.data)])
         node = model_node(job)
         models[m] = {"kind": str(node.kind), "settings": OmegaConf.to_container(node, resolve=True)}
     cal = len(ds.select(split="calibration").periods)
@@ -197,10 +188,6 @@ def what_ran(cfg: DictConfig, ds: Dataset, adaptivity_ran: bool = True) -> dict:
         out["adaptivity"] = {"model": cfg.adaptivity.model, "model_label": label(cfg.adaptivity.model),
                              "n_drivers": int(cfg.adaptivity.n_drivers), "episodes": int(cfg.adaptivity.episodes)}
     return out
-
-
-def _natural(s: str):
-    return (0, int(s)) if s.isdigit() else (1, s)
 
 
 def validate_stage(ds: Dataset, fitted: dict, out: Path, styles: dict[str, str]) -> dict:

@@ -87,9 +87,9 @@ class UnknownDriver(ConfigError, KeyError):
 
 
 def model_node(cfg: DictConfig) -> DictConfig:
-    """The model config with this kind's ``tweaks`` laid over it."""
-    tweaks = OmegaConf.create(cfg.tweaks or "{}")
-    if cfg.model.kind not in tweaks:
+    """The model config with this kind's ``overrides`` (the run's per-kind settings) laid over it."""
+    overrides = cfg.overrides or {}
+    if cfg.model.kind not in overrides:
         return cfg.model
     # a merge detaches the node from the train config, where its interpolations (e.g. DDPG's
     # ``periods_per_episode: ${data.episode_periods}``) resolve: resolve them first
@@ -97,11 +97,11 @@ def model_node(cfg: DictConfig) -> DictConfig:
     for key in cfg.model:
         if OmegaConf.is_interpolation(cfg.model, key):
             node[key] = cfg.model[key]
-    return OmegaConf.merge(node, tweaks[cfg.model.kind])  # the typed node rejects unknown keys
+    return OmegaConf.merge(node, overrides[cfg.model.kind])  # the typed node rejects unknown keys
 
 
 #: Keys of the train config that cannot change a job's results.
-NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "tweaks", "data.path", "data.name",
+NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "overrides", "data.path", "data.name",
                "data.report_suffix")
 
 
@@ -112,7 +112,7 @@ def job_modules(kind: str) -> list[str]:
 
 
 def job_fingerprint(cfg: DictConfig, package: Path | None = None) -> dict:
-    """What the job's results depend on: its settings (the model's with its tweaks), the data's
+    """What the job's results depend on: its settings (the model's with its kind's overrides), the data's
     content and the code of its kind (:func:`job_modules`; ``package``: the package folder to
     read it from, this one's by default). ``carfollow.reproduce`` computes it too, to know which
     jobs to launch."""

@@ -1,5 +1,5 @@
 """The comparison stage: per-driver values over seeds, intervals, paired tests, and the pooled
-(one-driver) case paired over validation periods (carfollow/experiments/comparison.py)."""
+(one-driver) case paired over validation periods (carfollow/analysis/comparison.py)."""
 
 import numpy as np
 import pytest

@@ -1,5 +1,5 @@
 """The reference rows: the generator's driver law as a simulator policy (oracle, memoryless
-oracle) and zero acceleration (carfollow/experiments/floors.py, data_synth/policy.py)."""
+oracle) and zero acceleration (carfollow/pipeline/floors.py, data_synth/policy.py)."""
 
 import numpy as np
 import pytest

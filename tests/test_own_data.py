@@ -19,12 +19,12 @@ from carfollow.config import custom_data_name
 from carfollow.data import Dataset, Period
 from carfollow.models import load_checkpoint
 from carfollow.pipeline.source import dataset_from_config
-from carfollow.pipeline.sweep import Job, collect, tweaks_override
+from carfollow.pipeline.sweep import Job, collect, kind_overrides
 from carfollow.train import CONF_DIR, run
 
 ROOT = Path(__file__).resolve().parents[1]
 #: What the tests add to the recipe's commands: small models, outputs below tmp_path.
-SMALL = tweaks_override({"idm": {"population": 6, "max_generations": 2, "stall_generations": 1, "runs": 1},
+SMALL = kind_overrides({"idm": {"population": 6, "max_generations": 2, "stall_generations": 1, "runs": 1},
                          "ddpg": {"episodes": 1, "replay_start": 200, "batch_size": 16, "buffer_size": 500,
                                   "hidden": 8, "periods_per_episode": 5}})
 

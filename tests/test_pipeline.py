@@ -18,6 +18,7 @@ from carfollow.sim.scoring import score_policy
 from carfollow.train import CONF_DIR
 
 from .test_train_config import tiny_dataset
+from .tiny_numbers import STORED, flat, tiny_numbers
 
 pytestmark = pytest.mark.slow
 
@@ -31,6 +32,12 @@ def test_miniature_pipeline_every_stage(tmp_path):
     results = reproduce(cfg, tmp_path)
     saved = json.loads((tmp_path / "results.json").read_text())
     assert RESULT_KEYS <= set(saved)
+    # the numbers of the tiny run of edc2c65 (before issue 28's refactor), to float rounding
+    stored, now = flat(json.loads(STORED.read_text())), flat(json.loads(json.dumps(tiny_numbers(saved))))
+    assert set(now) == set(stored)
+    changed = [k for k in stored if now[k] != pytest.approx(stored[k], rel=1e-6, nan_ok=True)]
+    assert not changed, f"{len(changed)} of {len(stored)} numbers differ from {STORED}, e.g. " + \
+        "; ".join(f"{k}: {stored[k]} -> {now[k]}" for k in changed[:5])
     assert set(saved["models"]) == set(cfg.models)
     drivers = saved["styles"].keys()
     assert len(drivers) == 4

@@ -114,7 +114,7 @@ def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path):
     runs = tmp_path / "runs"
     j = sweep.Job("zero", "all", 0)
     assert not _job_current(rcfg, j, runs)
-    sweep.run_sweep(["zero"], ["all"], 0, runs, rcfg.data, "basic", rcfg.overrides, progress=False)
+    sweep.run_sweep([j], OmegaConf.merge(rcfg, {"launcher": "basic", "progress": False}), runs)
     assert _job_current(rcfg, j, runs)
     assert not _job_current(OmegaConf.merge(rcfg, {"data": {"max_periods": 2}}), j, runs)
     rewrite(data, 0.8)

@@ -85,8 +85,8 @@ def test_ddpg_episode_periods_follow_the_data_unless_the_model_sets_them(model):
 
     from carfollow.train import model_node
 
-    def periods(overrides, tweaks=None):
-        cfg = compose_train([f"model={model}", *overrides] + ([f"tweaks='{tweaks}'"] if tweaks else []))
+    def periods(overrides, kind=None):
+        cfg = compose_train([f"model={model}", *overrides] + ([f"++overrides={kind}"] if kind else []))
         return OmegaConf.to_object(model_node(cfg)).periods_per_episode
 
     assert periods(["data=synthetic"]) == 70                      # the paper's episode
@@ -94,6 +94,6 @@ def test_ddpg_episode_periods_follow_the_data_unless_the_model_sets_them(model):
     assert periods(["data=ngsim_transfollower"]) == 70
     assert periods(["data=ngsim_i80", "data.episode_periods=40"]) == 40
     assert periods(["data=ngsim_i80", "model.periods_per_episode=60"]) == 60   # the model's own key wins
-    # a job's tweaks (as reproduce passes them) detach the node: the data's value still resolves
-    assert periods(["data=ngsim_i80"], tweaks='{"ddpg": {"episodes": 3}}') == 25
-    assert periods(["data=ngsim_i80"], tweaks='{"ddpg": {"periods_per_episode": 10}}') == 10
+    # a job's per-kind overrides (as reproduce passes them) detach the node: the data's value still resolves
+    assert periods(["data=ngsim_i80"], kind="{ddpg:{episodes:3}}") == 25
+    assert periods(["data=ngsim_i80"], kind="{ddpg:{periods_per_episode:10}}") == 10

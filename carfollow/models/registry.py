@@ -7,7 +7,7 @@ loop, which extra results it adds, whether adaptivity applies). The training ent
 sweeps, the analysis and the report only ask this registry, never test a kind's name or a
 policy's class, so adding a model means adding one module (and a conf/model YAML). Kinds are
 found in the built-in modules (:data:`carfollow.models.BUILTIN`) and in the ``carfollow.models``
-entry point group of any installed package (docs/models.md "Your own kind").
+entry point group of any installed package (docs/architecture.md "Adding a model kind").
 """
 
 from __future__ import annotations
@@ -197,7 +197,7 @@ class ModelKind:
     configs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     """Model configs the kind ships as Hydra ConfigStore nodes ``model/<name>`` (name -> settings
     over the schema's defaults), so that ``model=<name>`` composes in every process without a YAML
-    in conf/model/: the way for a kind of another package (docs/models.md "Your own kind"). The
+    in conf/model/: the way for a kind of another package (docs/architecture.md "Adding a model kind"). The
     built-in kinds' configs are the YAMLs of conf/model/."""
     reference: str | None = None
     """The report's reference row the kind's models stand for (zero: ``zero_acceleration``): a run

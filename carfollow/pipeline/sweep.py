@@ -34,11 +34,18 @@ def data_overrides(data_cfg) -> list[str]:
 
 
 def _value(v) -> str:
+    """``v`` in Hydra's override grammar (nested mappings and lists too, typed, not a string)."""
     if isinstance(v, bool):
         return str(v).lower()
+    if v is None:
+        return "null"
     if isinstance(v, str):
         # quote so that Hydra's override parser accepts paths with '=' ',' or spaces
         return "'" + v.replace("'", "\\'") + "'"
+    if isinstance(v, dict):
+        return "{" + ",".join(f"{k}:{_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_value(x) for x in v) + "]"
     return str(v)
 
 
@@ -63,11 +70,24 @@ class Job:
     def block_overrides(self) -> list[str]:
         return [f"drivers_per_job={self.per_job}", f"driver_block={self.block}"] if self.per_job else []
 
+    def overrides(self, cfg) -> list[str]:
+        """The ``carfollow.train`` overrides of this job in the run ``cfg`` (the reproduce config):
+        the one description of a job, which the sweep launches (:func:`sweep_command`) and the
+        pipeline composes to check a finished job's fingerprint. The run's per-kind ``overrides``
+        travel as one typed Hydra mapping, the resolved data group key by key, and the
+        ``launcher_args`` that are train settings (not ``hydra.*``) after them."""
+        return [f"model={self.model}", f"driver={self.driver}", *self.block_overrides(),
+                *seed_overrides(self.seeds, together=True), f"selection_holdout={float(cfg.selection_holdout)}",
+                *data_overrides(cfg.data), kind_overrides(cfg.overrides),
+                *(a for a in cfg.launcher_args if not a.lstrip("+~").startswith("hydra"))]
 
-def tweaks_override(overrides) -> str:
-    """``{ddpg: {episodes: 8}}`` as the override ``tweaks='{"ddpg": {"episodes": 8}}'`` (JSON is YAML)."""
+
+def kind_overrides(overrides) -> str:
+    """The per-kind model settings ``{ddpg: {episodes: 8}}`` as the train override
+    ``++overrides={ddpg:{episodes:8}}`` (Hydra's own grammar: typed values, no JSON string; ``++``
+    sets a mapping whole, where a plain override would merge into the schema's empty one)."""
     plain = OmegaConf.to_container(overrides, resolve=True) if not isinstance(overrides, dict) else overrides
-    return f"tweaks={_value(json.dumps(plain or {}))}"
+    return f"++overrides={_value(plain or {})}"
 
 
 def seed_overrides(seeds, together: bool) -> list[str]:
@@ -78,34 +98,30 @@ def seed_overrides(seeds, together: bool) -> list[str]:
     return [f"seed={','.join(map(str, seeds))}"]
 
 
-def sweep_command(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
-                  overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
-                  together: bool = False, selection_holdout: float | None = None,
-                  drivers_per_job: int = 0, blocks: tuple[int, ...] = ()) -> list[str]:
-    """The command of one multirun over ``models`` x ``drivers`` x ``seeds`` (joined with commas,
-    Hydra's sweep syntax; ``together``: the seeds in one job per model and driver) x, with
-    ``drivers_per_job``, the driver ``blocks`` of ``driver=all``; ``overrides`` are the
-    per-kind model settings, ``selection_holdout`` the run's selection slice (every job the same),
-    ``extra`` any further train overrides."""
-    holdout = [] if selection_holdout is None else [f"selection_holdout={float(selection_holdout)}"]
-    split = ([f"drivers_per_job={drivers_per_job}", f"driver_block={','.join(map(str, blocks))}"]
-             if drivers_per_job > 0 else [])
-    return [sys.executable, "-m", "carfollow.train", "-m",
-            f"model={','.join(models)}", f"driver={','.join(drivers)}", *seed_overrides(seeds, together), *split,
-            *holdout, f"paths.root={_value(str(runs))}", f"threads={threads}", f"progress={str(progress).lower()}",
-            f"hydra/launcher={launcher}", *data_overrides(data_cfg), tweaks_override(overrides), *extra]
+def sweep_command(jobs: list[Job], cfg, runs: Path, extra: list[str] = ()) -> list[str]:
+    """One ``carfollow.train -m`` multirun launching ``jobs`` of the run ``cfg``: each key of the
+    jobs' :meth:`Job.overrides` with its values joined by commas (Hydra's sweep syntax, so the
+    multirun is the product of the values: jobs of one sweep differ in model, driver, seeds and
+    block), then where the outputs go, the launcher and ``extra`` (train or launcher overrides)."""
+    keys: dict[str, list[str]] = {}
+    for job in jobs:
+        for override in job.overrides(cfg):
+            key, _, value = override.partition("=")
+            values = keys.setdefault(key, [])
+            if value not in values:
+                values.append(value)
+    swept = [f"{k}={','.join(v)}" for k, v in keys.items()]
+    launcher = [a for a in cfg.launcher_args if a.lstrip("+~").startswith("hydra")]
+    return [sys.executable, "-m", "carfollow.train", "-m", *swept, f"paths.root={_value(str(runs))}",
+            f"threads={cfg.threads}", f"progress={str(bool(cfg.progress)).lower()}", f"hydra/launcher={cfg.launcher}",
+            *launcher, *extra]
 
 
-def run_sweep(models: list[str], drivers: list[str], seeds, runs: Path, data_cfg, launcher: str,
-              overrides, threads: int = 1, progress: bool = True, extra: list[str] = (),
-              env: dict | None = None, together: bool = False, selection_holdout: float | None = None,
-              drivers_per_job: int = 0, blocks: tuple[int, ...] = ()) -> None:
+def run_sweep(jobs: list[Job], cfg, runs: Path, extra: list[str] = (), env: dict | None = None) -> None:
     """Run one multirun (:func:`sweep_command`) and wait for it."""
-    if not models:
+    if not jobs:
         return
-    cmd = sweep_command(models, drivers, seeds, runs, data_cfg, launcher, overrides, threads, progress, extra,
-                        together, selection_holdout, drivers_per_job, blocks)
-    run_in_groups([cmd], sweep_env(threads, env))
+    run_in_groups([sweep_command(jobs, cfg, runs, extra)], sweep_env(cfg.threads, env))
 
 
 def sweep_env(threads: int, env: dict | None = None) -> dict:
