@@ -35,7 +35,8 @@ def test_miniature_pipeline_every_stage(tmp_path):
     # the numbers of the tiny run of edc2c65 (before issue 28's refactor), to float rounding
     stored, now = flat(json.loads(STORED.read_text())), flat(json.loads(json.dumps(tiny_numbers(saved))))
     assert set(now) == set(stored)
-    changed = [k for k in stored if now[k] != pytest.approx(stored[k], rel=1e-6, nan_ok=True)]
+    changed = [k for k in stored if (now[k] != pytest.approx(stored[k], rel=1e-6, nan_ok=True)
+                                     if isinstance(stored[k], float) else now[k] != stored[k])]
     assert not changed, f"{len(changed)} of {len(stored)} numbers differ from {STORED}, e.g. " + \
         "; ".join(f"{k}: {stored[k]} -> {now[k]}" for k in changed[:5])
     assert set(saved["models"]) == set(cfg.models)
