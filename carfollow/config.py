@@ -136,6 +136,29 @@ class TrainConfig:
     (``++``: Hydra replaces a mapping given whole only so)
     (the same key as the reproduce profiles', which hand theirs to every job): lets one sweep over
     several model kinds carry kind-specific settings. Unknown keys are errors."""
+    # A job composes the same ``experiment`` group as the pipeline (``python -m carfollow.train
+    # experiment=quick model=ddpg_v``): it takes the profile's data, per-kind ``overrides``, seeds and
+    # progress; the keys below are the profile's settings of the pipeline, carried and not used.
+    profile: str = ""
+    """The experiment profile composed (conf/experiment/<profile>.yaml sets it), or empty."""
+    name: str = ""
+    """The profile's name (the pipeline's report folder); not read by a job."""
+    description: str = ""
+    """The profile's description; not read by a job."""
+    models: list[str] = field(default_factory=list)
+    """The profile's models; a job fits ``model``."""
+    job_per_driver: list[str] = field(default_factory=list)
+    """The profile's per-driver kinds; a job fits ``driver``."""
+    launcher: str = ""
+    """The profile's launcher of the sweeps; a job's is ``hydra/launcher``."""
+    launcher_args: list[str] = field(default_factory=list)
+    """The profile's further sweep overrides; not read by a job."""
+    seed_jobs: bool = False
+    """The profile's seed packing; a job trains ``seed`` or ``seeds``."""
+    adaptivity: dict[str, Any] = field(default_factory=dict)
+    """The profile's adaptivity stage; not read by a job."""
+    overwrite: bool = False
+    """The profile's report-folder setting; not read by a job."""
 
 
 def default_models() -> list[str]:
@@ -171,6 +194,10 @@ class AdaptivityConfig:
 class ReproduceConfig:
     name: str = "full"
     """Profile name; the report goes to ``reports/<name><data.report_suffix>``."""
+    profile: str = ""
+    """The experiment file of the profile (conf/experiment/<profile>.yaml sets it to its own name):
+    every calibration job composes ``experiment=<profile>`` too; empty: the jobs get every setting
+    as an override."""
     description: str = "The paper's scale: 20 drivers x 100 periods, 60 episodes, GA 300 x 300 x 12."
     """What the profile runs, printed at the top of the report."""
     paths: PathsConfig = field(default_factory=PathsConfig)

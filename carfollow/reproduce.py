@@ -177,7 +177,8 @@ def what_ran(cfg: DictConfig, ds: Dataset, adaptivity_ran: bool = True) -> dict:
 
     models = {}
     for m in cfg.models:
-        job = _compose_train([f"model={m}", sweep.kind_overrides(cfg.overrides), *sweep.data_overrides(cfg.data)])
+        job = _compose_train([*sweep.profile_overrides(cfg), f"model={m}", sweep.kind_overrides(cfg.overrides),
+                              *sweep.data_overrides(cfg.data)])
         node = model_node(job)
         models[m] = {"kind": str(node.kind), "settings": OmegaConf.to_container(node, resolve=True)}
     cal = len(ds.select(split="calibration").periods)
@@ -295,7 +296,7 @@ def run(cfg: DictConfig, out: Path) -> dict:
 
 
 #: Keys of the pipeline's config that cannot make its report another run's.
-NOT_THE_RUN = ("paths", "threads", "progress", "launcher", "launcher_args", "overwrite", "description", "data.path",
+NOT_THE_RUN = ("paths", "threads", "progress", "launcher", "launcher_args", "overwrite", "description", "profile", "data.path",
                "data.report_suffix", "adaptivity.workers")
 REPORT_FILES = ("REPORT.md", "results.json", "figures")
 

@@ -5,6 +5,11 @@
     python -m carfollow.train -m model=ddpg_s,ddpg_v driver=0,1,2 seed=0,1 hydra/launcher=local
     python -m carfollow.train model=ddpg_v driver=all seeds=[0,1,2]   # 3 seeds in one process
     python -m carfollow.train model=ddpg_v device=cuda                # on a CUDA GPU
+    python -m carfollow.train experiment=quick model=ddpg_v           # a job of the quick profile
+
+A job composes the same ``experiment`` group as ``carfollow.reproduce`` (conf/experiment/*.yaml: the
+profile's data, per-kind ``overrides``, seeds); the pipeline launches each job from
+:meth:`carfollow.pipeline.sweep.Job.overrides`, which also feeds its check of a finished job.
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
@@ -102,7 +107,8 @@ def model_node(cfg: DictConfig) -> DictConfig:
 
 #: Keys of the train config that cannot change a job's results.
 NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "overrides", "data.path", "data.name",
-               "data.report_suffix")
+               "data.report_suffix", "profile", "name", "description", "models", "job_per_driver", "launcher",
+               "launcher_args", "seed_jobs", "adaptivity", "overwrite")
 
 
 def job_modules(kind: str) -> list[str]:

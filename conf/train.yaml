@@ -3,6 +3,8 @@ defaults:
   - train_schema
   - data: synthetic
   - model: ddpg_v
+  # a reproduce profile (conf/experiment/*.yaml): its data, per-kind overrides, seeds and progress
+  - experiment: null
   - _self_
 
 driver: all

@@ -98,4 +98,5 @@ def test_the_pipeline_splits_batched_kinds_only(tmp_path, monkeypatch):
         ddpg = next(c for c in cmds if "model=ddpg_v" in c)
         idm = next(c for c in cmds if "model=idm" in c)
         assert "drivers_per_job=2" in ddpg and "driver_block=0,1,2" in ddpg and "driver=all" in ddpg
-        assert not any(a.startswith("drivers_per_job") for a in idm) and "driver=a,b,c,d,e" in idm
+        # per-driver jobs say they are not split (a profile's drivers_per_job is the run's, not theirs)
+        assert "drivers_per_job=0" in idm and "driver=a,b,c,d,e" in idm

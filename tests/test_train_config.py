@@ -97,3 +97,24 @@ def test_ddpg_episode_periods_follow_the_data_unless_the_model_sets_them(model):
     # a job's per-kind overrides (as reproduce passes them) detach the node: the data's value still resolves
     assert periods(["data=ngsim_i80"], kind="{ddpg:{episodes:3}}") == 25
     assert periods(["data=ngsim_i80"], kind="{ddpg:{periods_per_episode:10}}") == 10
+
+
+def test_a_job_composes_the_profile_reproduce_runs():
+    """``carfollow.train experiment=tiny`` is the job the tiny pipeline launches: the same settings
+    and model (the pipeline passes the data, seeds and per-kind overrides again, as the run may have
+    changed them, and they agree)."""
+    from carfollow import fingerprint
+    from carfollow.pipeline.sweep import Job
+    from carfollow.reproduce import _compose
+    from carfollow.train import NOT_RESULTS, model_node
+
+    run = _compose("reproduce", ["experiment=tiny"])
+    assert run.profile == "tiny"
+    launched = compose_train(Job("ddpg_v", "all", (0, 1)).overrides(run))
+    alone = compose_train(["experiment=tiny", "model=ddpg_v"])
+    assert list(alone.seeds) == [0, 1] and alone.data.synth.drivers == 4 and model_node(alone).episodes == 2
+    assert fingerprint.settings(launched, NOT_RESULTS) == fingerprint.settings(alone, NOT_RESULTS)
+    assert fingerprint.settings(model_node(launched)) == fingerprint.settings(model_node(alone))
+    # a per-driver job of the profile trains the one seed it is given, not the profile's seeds
+    one = compose_train(Job("idm", "D01", (1,)).overrides(run))
+    assert list(one.seeds) == [] and one.seed == 1 and one.drivers_per_job == 0

@@ -68,18 +68,25 @@ class Job:
                 / seed_folder(self.seeds[0], self.seeds))
 
     def block_overrides(self) -> list[str]:
-        return [f"drivers_per_job={self.per_job}", f"driver_block={self.block}"] if self.per_job else []
+        """Always explicit: a profile that sets ``drivers_per_job`` must not split a per-driver job."""
+        return [f"drivers_per_job={self.per_job}", f"driver_block={self.block}"]
 
     def overrides(self, cfg) -> list[str]:
         """The ``carfollow.train`` overrides of this job in the run ``cfg`` (the reproduce config):
         the one description of a job, which the sweep launches (:func:`sweep_command`) and the
-        pipeline composes to check a finished job's fingerprint. The run's per-kind ``overrides``
+        pipeline composes to check a finished job's fingerprint. The job composes the run's profile
+        (``experiment=<profile>``), then the settings the run may have changed since: the run's per-kind ``overrides``
         travel as one typed Hydra mapping, the resolved data group key by key, and the
         ``launcher_args`` that are train settings (not ``hydra.*``) after them."""
-        return [f"model={self.model}", f"driver={self.driver}", *self.block_overrides(),
+        return [*profile_overrides(cfg), f"model={self.model}", f"driver={self.driver}", *self.block_overrides(),
                 *seed_overrides(self.seeds, together=True), f"selection_holdout={float(cfg.selection_holdout)}",
                 *data_overrides(cfg.data), kind_overrides(cfg.overrides),
                 *(a for a in cfg.launcher_args if not a.lstrip("+~").startswith("hydra"))]
+
+
+def profile_overrides(cfg) -> list[str]:
+    """``experiment=<profile>``: a job composes the profile of the run ``cfg`` (when it names one)."""
+    return [f"experiment={cfg.profile}"] if cfg.get("profile") else []
 
 
 def kind_overrides(overrides) -> str:
@@ -91,11 +98,12 @@ def kind_overrides(overrides) -> str:
 
 
 def seed_overrides(seeds, together: bool) -> list[str]:
-    """``seeds=[0,1,2]`` (one job trains them all) when ``together``, else the sweep ``seed=0,1,2``."""
+    """``seeds=[0,1,2]`` (one job trains them all) when ``together``, else the sweep ``seed=0,1,2``
+    with ``seeds=[]`` (a profile's ``seeds`` are the run's, not one job's)."""
     seeds = [int(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
     if together and len(seeds) > 1:
         return [f"seeds=[{','.join(map(str, seeds))}]"]
-    return [f"seed={','.join(map(str, seeds))}"]
+    return [f"seed={','.join(map(str, seeds))}", "seeds=[]"]
 
 
 def sweep_command(jobs: list[Job], cfg, runs: Path, extra: list[str] = ()) -> list[str]:

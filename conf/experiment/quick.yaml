@@ -2,6 +2,7 @@
 # Every stage of the paper, small, with 3 seeds: under 15 minutes on 2 cores (measured in
 # docs/performance.md). What is smaller than the paper is printed at the top of the report (description).
 name: quick
+profile: quick  # this file: the calibration jobs compose experiment=quick too
 description: >-
   Quick profile: 6 synthetic drivers x 24 periods (17 calibration / 7 validation) instead of 20 x 100;
   DDPG 5 episodes with replay start 2000 (paper: 60 and 7000); IDM GA population 60, at most 40

@@ -1,6 +1,7 @@
 # @package _global_
 # A miniature of the pipeline for tests: every stage, in about a minute. Not for conclusions.
 name: tiny
+profile: tiny  # this file: the calibration jobs compose experiment=tiny too
 description: "Tiny test profile: 4 drivers x 10 periods, 2 DDPG episodes, a token GA; checks plumbing only."
 launcher: basic
 progress: false
