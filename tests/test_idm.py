@@ -178,7 +178,7 @@ def test_the_run_kept_is_the_best_on_the_slice_not_on_calibration_fitness_or_val
            for i, p in enumerate(known_idm_periods(CAUTIOUS, n_periods=2, seed=2, driver="a"))]
     scripted = [(TRUE, 0.001), (AGGRESSIVE, 0.2), (CAUTIOUS, 0.3)]  # (params, calibration fitness)
 
-    def fake_calibrate(periods, cfg, seed, progress=False, desc=""):
+    def fake_calibrate(periods, cfg, seed, progress=False, desc="", device="cpu"):
         assert [p.period for p in periods] == ["p0", "p1", "p2", "p3"]  # the GA sees the fit part only
         runs = [ga.RunResult(seed + r, np.array(params), f, f, 0, 1, [f], [f]) for r, (params, f) in enumerate(scripted)]
         return min(runs, key=lambda r: r.fitness), runs
