@@ -131,13 +131,49 @@ class TrainConfig:
     progress: bool = True
     """Show progress bars. Long stages (a DDPG episode, a GA, NNa/RNN training) also log their
     progress (done, rate, ETA) at most every 30 s whatever this says (:mod:`carfollow.progress`)."""
-    tweaks: str = ""
-    """Per-kind settings laid over the model config, as a YAML mapping, e.g.
-    ``'{ddpg: {episodes: 8}, idm: {runs: 3}}'``: lets one sweep over several model kinds carry
-    kind-specific settings (the reproduce profiles use it). Unknown keys are errors."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """Per-kind settings laid over the model config, e.g. ``++overrides={ddpg:{episodes:8},idm:{runs:3}}``
+    (``++``: Hydra replaces a mapping given whole only so)
+    (the same key as the reproduce profiles', which hand theirs to every job): lets one sweep over
+    several model kinds carry kind-specific settings. Unknown keys are errors."""
+    # A job composes the same ``experiment`` group as the pipeline (``python -m carfollow.train
+    # experiment=quick model=ddpg_v``): it takes the profile's data, per-kind ``overrides``, seeds and
+    # progress; the keys below are the profile's settings of the pipeline, carried and not used.
+    profile: str = ""
+    """The experiment profile composed (conf/experiment/<profile>.yaml sets it), or empty."""
+    name: str = ""
+    """The profile's name (the pipeline's report folder); not read by a job."""
+    description: str = ""
+    """The profile's description; not read by a job."""
+    models: list[str] = field(default_factory=list)
+    """The profile's models; a job fits ``model``."""
+    job_per_driver: list[str] = field(default_factory=list)
+    """The profile's per-driver kinds; a job fits ``driver``."""
+    launcher: str = ""
+    """The profile's launcher of the sweeps; a job's is ``hydra/launcher``."""
+    launcher_args: list[str] = field(default_factory=list)
+    """The profile's further sweep overrides; not read by a job."""
+    seed_jobs: bool = False
+    """The profile's seed packing; a job trains ``seed`` or ``seeds``."""
+    adaptivity: dict[str, Any] = field(default_factory=dict)
+    """The profile's adaptivity stage; not read by a job."""
+    overwrite: bool = False
+    """The profile's report-folder setting; not read by a job."""
 
 
-DEFAULT_MODELS = ["ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt", "idm", "rnn", "loess", "nna", "nna_rt"]
+def default_models() -> list[str]:
+    """The model configs the paper's run fits: every kind's :attr:`~carfollow.models.ModelKind.models`,
+    in kind order (ddpg_s, ddpg_v, ddpg_vrt, ddpg_srt, idm, rnn, loess, nna, nna_rt)."""
+    from .models import all_kinds
+
+    return [m for kind in all_kinds() for m in kind.models]
+
+
+def per_driver_kinds() -> list[str]:
+    """The kinds fitted one job per driver: those not :attr:`~carfollow.models.ModelKind.batched`."""
+    from .models import all_kinds
+
+    return [kind.kind for kind in all_kinds() if not kind.batched]
 
 
 @dataclass
@@ -158,17 +194,22 @@ class AdaptivityConfig:
 class ReproduceConfig:
     name: str = "full"
     """Profile name; the report goes to ``reports/<name><data.report_suffix>``."""
+    profile: str = ""
+    """The experiment file of the profile (conf/experiment/<profile>.yaml sets it to its own name):
+    every calibration job composes ``experiment=<profile>`` too; empty: the jobs get every setting
+    as an override."""
     description: str = "The paper's scale: 20 drivers x 100 periods, 60 episodes, GA 300 x 300 x 12."
     """What the profile runs, printed at the top of the report."""
     paths: PathsConfig = field(default_factory=PathsConfig)
     data: DataConfig = field(default_factory=DataConfig)
-    models: list[str] = field(default_factory=lambda: list(DEFAULT_MODELS))
+    models: list[str] = field(default_factory=default_models)
     """Model configs (conf/model/*.yaml) to calibrate and compare."""
     overrides: dict[str, Any] = field(default_factory=dict)
     """Model settings per kind for every calibration job, e.g. ``{ddpg: {episodes: 8}}`` (passed
-    to ``carfollow.train`` as ``tweaks``)."""
-    job_per_driver: list[str] = field(default_factory=lambda: ["idm", "loess"])
-    """Kinds swept as one job per driver (the others train all drivers batched, ``driver=all``)."""
+    to every ``carfollow.train`` job as its own ``overrides``, one typed Hydra mapping)."""
+    job_per_driver: list[str] = field(default_factory=per_driver_kinds)
+    """Kinds swept as one job per driver (the others train all drivers batched, ``driver=all``);
+    by default the kinds that declare ``batched=False`` (IDM, Loess)."""
     launcher: str = "local"
     """Hydra launcher of the calibration sweeps: local (joblib), basic, submitit_local, slurm."""
     launcher_args: list[str] = field(default_factory=list)
@@ -380,4 +421,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="data", name="schema", node=DataConfig)
     for kind in KINDS.values():
         cs.store(group="model", name=f"{kind.kind}_schema", node=kind.config)
+        for name, settings in kind.configs.items():  # a kind of another package: its model configs
+            cs.store(group="model", name=name, node=OmegaConf.merge(OmegaConf.structured(kind.config),
+                                                                    {"kind": kind.kind, "name": name, **settings}))
     return cs

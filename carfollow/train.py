@@ -5,6 +5,11 @@
     python -m carfollow.train -m model=ddpg_s,ddpg_v driver=0,1,2 seed=0,1 hydra/launcher=local
     python -m carfollow.train model=ddpg_v driver=all seeds=[0,1,2]   # 3 seeds in one process
     python -m carfollow.train model=ddpg_v device=cuda                # on a CUDA GPU
+    python -m carfollow.train experiment=quick model=ddpg_v           # a job of the quick profile
+
+A job composes the same ``experiment`` group as ``carfollow.reproduce`` (conf/experiment/*.yaml: the
+profile's data, per-kind ``overrides``, seeds); the pipeline launches each job from
+:meth:`carfollow.pipeline.sweep.Job.overrides`, which also feeds its check of a finished job.
 
 Each job writes, under its Hydra output folder: ``models/<driver>.pt`` (checkpoints that load
 with ``torch.load(weights_only=True)``), ``tb/`` (TensorBoard), ``metrics.json`` (calibration
@@ -35,11 +40,11 @@ from omegaconf import DictConfig, OmegaConf
 from . import fingerprint
 from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
-from .data.source import data_path, dataset_from_config
 from .errors import ConfigError, reported
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
 from .models import KINDS, FitTask, get_kind, load_checkpoint, load_policy
 from .models.checkpoint import check_owner
+from .pipeline.source import data_path, dataset_from_config
 from .runtime import ended_with_parent, prepare_process, resolve_device
 from .sim.scoring import score_policy
 
@@ -87,9 +92,9 @@ class UnknownDriver(ConfigError, KeyError):
 
 
 def model_node(cfg: DictConfig) -> DictConfig:
-    """The model config with this kind's ``tweaks`` laid over it."""
-    tweaks = OmegaConf.create(cfg.tweaks or "{}")
-    if cfg.model.kind not in tweaks:
+    """The model config with this kind's ``overrides`` (the run's per-kind settings) laid over it."""
+    overrides = cfg.overrides or {}
+    if cfg.model.kind not in overrides:
         return cfg.model
     # a merge detaches the node from the train config, where its interpolations (e.g. DDPG's
     # ``periods_per_episode: ${data.episode_periods}``) resolve: resolve them first
@@ -97,12 +102,13 @@ def model_node(cfg: DictConfig) -> DictConfig:
     for key in cfg.model:
         if OmegaConf.is_interpolation(cfg.model, key):
             node[key] = cfg.model[key]
-    return OmegaConf.merge(node, tweaks[cfg.model.kind])  # the typed node rejects unknown keys
+    return OmegaConf.merge(node, overrides[cfg.model.kind])  # the typed node rejects unknown keys
 
 
 #: Keys of the train config that cannot change a job's results.
-NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "tweaks", "data.path", "data.name",
-               "data.report_suffix")
+NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "overrides", "data.path", "data.name",
+               "data.report_suffix", "profile", "name", "description", "models", "job_per_driver", "launcher",
+               "launcher_args", "seed_jobs", "adaptivity", "overwrite")
 
 
 def job_modules(kind: str) -> list[str]:
@@ -112,7 +118,7 @@ def job_modules(kind: str) -> list[str]:
 
 
 def job_fingerprint(cfg: DictConfig, package: Path | None = None) -> dict:
-    """What the job's results depend on: its settings (the model's with its tweaks), the data's
+    """What the job's results depend on: its settings (the model's with its kind's overrides), the data's
     content and the code of its kind (:func:`job_modules`; ``package``: the package folder to
     read it from, this one's by default). ``carfollow.reproduce`` computes it too, to know which
     jobs to launch."""
@@ -273,13 +279,6 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     write_atomic(out_dir / "fingerprint.json", json.dumps({**fp, "metrics_sha1": fingerprint.text_sha1(text)}, indent=1))
     write_atomic(metrics_path, text)  # written last: its presence means the job finished
     return result
-
-
-def per_seed_results(metrics: dict) -> dict[int, dict]:
-    """A job's ``metrics.json`` as ``{seed: one-seed result}``, for one seed or several."""
-    if "per_seed" in metrics:
-        return {int(s): r for s, r in metrics["per_seed"].items()}
-    return {int(metrics["seed"]): metrics}
 
 
 register_configs()

@@ -1,5 +1,5 @@
 """The reference rows: the generator's driver law as a simulator policy (oracle, memoryless
-oracle) and zero acceleration (carfollow/experiments/floors.py, data_synth/policy.py)."""
+oracle) and zero acceleration (carfollow/pipeline/floors.py, data_synth/policy.py)."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ import torch
 
 from carfollow.data import load_dataset
 from carfollow.data.dataset import PeriodBatch
-from carfollow.experiments.floors import floors_stage
+from carfollow.pipeline.floors import floors_stage
 from carfollow.sim.scoring import score_stacked
 from carfollow.sim.simulator import simulate
 from data_synth import GeneratorConfig, write

@@ -18,7 +18,8 @@ from omegaconf import OmegaConf
 from carfollow.data import Dataset, Period, load_dataset
 from carfollow.data.validate import DataError, ValidationOptions
 from carfollow.ledger import exclusive
-from carfollow.models.checkpoint import CheckpointError, load_checkpoint, load_policy, save_checkpoint
+from carfollow.models import load_policy
+from carfollow.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from carfollow.models.ddpg.config import DDPGConfig, check_config
 from carfollow.train import CONF_DIR, resolve_drivers, run
 
@@ -98,7 +99,7 @@ def test_interrupted_job_refuses_to_resume_on_changed_data(tmp_path):
 def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path, tiny_data):
     """The pipeline's own idea of a job's fingerprint (composed in-process) is the one the job
     records when launched by the sweep (a subprocess)."""
-    from carfollow.experiments import sweep
+    from carfollow.pipeline import sweep
     from carfollow.reproduce import _job_current
 
     data = tiny_data
@@ -108,7 +109,7 @@ def test_pipeline_relaunches_only_jobs_of_changed_inputs(tmp_path, tiny_data):
     runs = tmp_path / "runs"
     j = sweep.Job("zero", "all", 0)
     assert not _job_current(rcfg, j, runs)
-    sweep.run_sweep(["zero"], ["all"], 0, runs, rcfg.data, "basic", rcfg.overrides, progress=False)
+    sweep.run_sweep([j], OmegaConf.merge(rcfg, {"launcher": "basic", "progress": False}), runs)
     assert _job_current(rcfg, j, runs)
     assert not _job_current(OmegaConf.merge(rcfg, {"data": {"max_periods": 2}}), j, runs)
     rewrite(data, 0.8)
@@ -262,7 +263,7 @@ def test_two_jobs_cannot_share_a_folder(tmp_path):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_kill_9_of_the_pipeline_ends_its_sweep(tmp_path):
     pidfile = tmp_path / "worker.pid"
-    parent = ("import sys\nfrom carfollow.experiments.sweep import run_in_group\n"
+    parent = ("import sys\nfrom carfollow.pipeline.sweep import run_in_group\n"
               f"run_in_group([sys.executable, '-c', {LAUNCHER!r}, sys.argv[1], 'stubborn'], grace=0.5)\n")
     proc = subprocess.Popen([sys.executable, "-c", parent, str(pidfile)], cwd=ROOT)
     deadline = time.time() + 60

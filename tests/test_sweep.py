@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from carfollow.experiments.sweep import run_in_group
+from carfollow.pipeline.sweep import run_in_group
 
 from .helpers import LAUNCHER, alive
 

@@ -1,10 +1,10 @@
-"""Bootstrap intervals, paired Wilcoxon tests and Holm's correction (carfollow/report/uncertainty.py)."""
+"""Bootstrap intervals, paired Wilcoxon tests and Holm's correction (carfollow/analysis/uncertainty.py)."""
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from carfollow.report import uncertainty as U
+from carfollow.analysis import uncertainty as U
 
 
 def test_mean_ci_is_scipys_bca_bootstrap_over_drivers_seeded():

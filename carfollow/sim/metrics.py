@@ -12,7 +12,7 @@ Two rules the paper leaves open (docs/deviations.md):
 * **An all-zero observation makes the RMSPE undefined**: a period (or set) whose observed speeds
   are all 0 after t = 0 has no denominator; its speed RMSPE is NaN (not ``inf`` or a huge value
   from a clamped denominator), a :class:`UndefinedMetricWarning` says how many, and summaries
-  over drivers or periods count and leave them out (:mod:`carfollow.report.uncertainty`).
+  over drivers or periods count and leave them out (:mod:`carfollow.analysis.uncertainty`).
 """
 
 from __future__ import annotations
