@@ -16,7 +16,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from carfollow.config import custom_data_name
-from carfollow.data import Dataset, load_dataset
+from carfollow.data import Dataset, Period, load_dataset
 from carfollow.data.validate import DataError
 from carfollow.errors import ConfigError, JobRefused
 from carfollow.models.checkpoint import CheckpointError, load_checkpoint
@@ -282,3 +282,17 @@ def test_pandas_keeps_key_cells_blank_only_when_empty(tmp_path):
     with pytest.raises(DataError, match=r"column 'driver', row 4: blank driver"):
         load_dataset(path)
     assert pd.read_csv(path, nrows=0).columns.tolist()[0] == "driver"
+
+
+def test_loess_on_degenerate_data_is_a_data_error_naming_the_driver(tmp_path):
+    """A constant gap and no relative speed: scikit-misc's bare "Extrapolation not allowed with
+    blending" becomes an error naming the file, the driver and the flat predictors."""
+    rng = np.random.default_rng(0)
+    periods = []
+    for i in range(4):
+        vl = np.clip(10 + np.cumsum(rng.normal(0, 0.05, 60)), 0, None)
+        periods.append(Period("a", f"p{i}", "calibration" if i < 3 else "validation", vl, vl.copy(), np.full(60, 15.0)))
+    data = write_csv(tmp_path / "flat.csv", periods)
+    with pytest.raises(DataError, match=r"flat\.csv: loess cannot fit driver 'a' \(\d+ samples; range of rel_speed 0, "
+                                        r"spacing 0, speed .*\): Extrapolation not allowed with blending\. Its calibration"):
+        run(compose_custom(data, tmp_path / "runs", "model=loess"), tmp_path / "job")

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from ..data.dataset import forward_difference
+from ..data.validate import DataError
 from .checkpoint import save_checkpoint
 from .registry import FitTask, ModelKind, driver_seed, register
 
@@ -219,7 +220,17 @@ def fit(task: FitTask):
             # seeds fits Loess once (ModelKind.uses_seed)
             keep = np.random.default_rng(driver_seed(0, driver)).choice(len(x), cfg.max_samples, replace=False)
             x, y = x[np.sort(keep)], y[np.sort(keep)]
-        model = Loess(x, y, cfg)
+        try:
+            model = Loess(x, y, cfg)
+        except ValueError as e:  # scikit-misc's own words ("Extrapolation not allowed with blending", ...)
+            if "span in (0, 1]" in str(e):
+                raise
+            why = str(e)[2:-1] if str(e)[:2] in ("b'", 'b"') else str(e)  # skmisc raises bytes
+            spread = ", ".join(f"{a} {np.ptp(x[:, i]):.3g}" for i, a in enumerate(AXES))
+            raise DataError(f"{task.data.source}: loess cannot fit driver {driver!r} ({len(x)} samples; range of "
+                            f"{spread}): {why}. Its calibration data are too "
+                            "degenerate for a local regression on (relative speed, gap, speed), e.g. a constant gap "
+                            "or relative speed; check the data, or fit another kind") from None
         values, lo, hi = tabulate(model, x, y, cfg)
         log.info("%s %s: loess on %d samples, grid %s", cfg.name, driver, len(x), "x".join(map(str, cfg.grid)))
         state = {"values": torch.as_tensor(values, dtype=torch.float32)[None],
