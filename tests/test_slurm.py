@@ -26,6 +26,8 @@ from hydra import compose, initialize_config_dir
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR, slurm_job_id
 
+from .tiny_numbers import flat
+
 PROFILE = ["experiment=tiny", "seeds=[0]", "models=[ddpg_vrt,idm]", "adaptivity.n_drivers=0", "overrides.ddpg.episodes=4",
            "figure6_model=ddpg_vrt", "figure8_models=[ddpg_vrt,idm]"]
 # the README's recipe, on the partition and account tools/slurm-cluster.sh makes
@@ -84,15 +86,6 @@ def numbers(results: dict) -> dict:
         return [strip(v) for v in x] if isinstance(x, list) else x
 
     return {"table1": results["table1"], "styles": results["styles"], "models": strip(results["models"])}
-
-
-def flat(x, prefix: str = "") -> dict:
-    """Nested dicts and lists as {path: leaf}."""
-    if isinstance(x, dict):
-        return {k: v for key, val in x.items() for k, v in flat(val, f"{prefix}/{key}").items()}
-    if isinstance(x, list):
-        return {k: v for i, val in enumerate(x) for k, v in flat(val, f"{prefix}[{i}]").items()}
-    return {prefix: x}
 
 
 def sacct(job_ids) -> dict[str, str]:
