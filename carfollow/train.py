@@ -42,8 +42,9 @@ from .config import register_configs, reject_unknown_keys, seed_folder
 from .data.dataset import Dataset
 from .errors import ConfigError, reported
 from .ledger import FitClock, exclusive, interrupt_on_signals, write_atomic
-from .models import KINDS, FitTask, get_kind, load_checkpoint, load_policy
+from .models import KINDS, FitTask, get_kind, load_checkpoint
 from .models.checkpoint import check_owner
+from .models.registry import policy_from
 from .pipeline.source import data_path, dataset_from_config
 from .runtime import ended_with_parent, prepare_process, resolve_device
 from .sim.scoring import score_policy
@@ -129,10 +130,11 @@ def job_fingerprint(cfg: DictConfig, package: Path | None = None) -> dict:
                             fingerprint.code(job_modules(kind), of=kind, root=package))
 
 
-def score_checkpoints(ds: Dataset, checkpoints: dict[str, Path]) -> dict[str, dict]:
+def score_checkpoints(ds: Dataset, payloads: dict[str, dict]) -> dict[str, dict]:
+    """Each driver's checkpoint (loaded) scored on its calibration and validation periods."""
     scores = {}
-    for driver, path in checkpoints.items():
-        policy = load_policy(path)
+    for driver, payload in payloads.items():
+        policy = policy_from(payload)
         own = ds.select(driver)
         scores[driver] = {split: score_policy(policy, own.select(split=split))
                           for split in ("calibration", "validation")}
@@ -178,16 +180,6 @@ def job_seeds(cfg: DictConfig) -> list[int]:
 def seed_dirs(out_dir: Path, seeds: list[int]) -> dict[int, Path]:
     """Where each seed's results go: the job folder itself for one seed, else ``seed-<s>/`` in it."""
     return {seeds[0]: out_dir} if len(seeds) == 1 else {s: out_dir / seed_folder(s) for s in seeds}
-
-
-def checkpoint_diagnostics(checkpoints: dict[str, Path]) -> dict[str, dict]:
-    """What each fitter flagged about its fit (e.g. IDM parameters pinned at a bound), per driver."""
-    out = {}
-    for driver, path in checkpoints.items():
-        diag = load_checkpoint(path).get("diagnostics")
-        if diag:
-            out[driver] = diag
-    return out
 
 
 def run(cfg: DictConfig, out_dir: Path) -> dict:
@@ -238,12 +230,12 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
     with FitClock(clock_path) as clock:
         fitted = kind.fit_tasks(tasks, out_dir)
     fit_s = clock.this
-    for task, checkpoints in zip(tasks, fitted):  # whatever a kind reused or wrote, it must be this job's
-        for d, path in checkpoints.items():
-            check_owner(load_checkpoint(path), task.owner(d), path)
     results = {}
-    for s, checkpoints in zip(seeds, fitted):
-        scores = score_checkpoints(ds, checkpoints)
+    for s, task, checkpoints in zip(seeds, tasks, fitted):
+        payloads = {d: load_checkpoint(p) for d, p in checkpoints.items()}  # each read once
+        for d, payload in payloads.items():  # whatever a kind reused or wrote, it must be this job's
+            check_owner(payload, task.owner(d), checkpoints[d])
+        scores = score_checkpoints(ds, payloads)
         results[s] = {
             "model": model_cfg.name, "kind": model_cfg.kind, "data": cfg.data.name, "source": ds.source,
             "seed": s, "selection_holdout": float(cfg.selection_holdout),
@@ -259,7 +251,8 @@ def _run(cfg: DictConfig, out_dir: Path) -> dict:
             "slurm_job_id": slurm_job_id(),  # the job that finished it (None when not run by SLURM)
             "fingerprint": fp,
         }
-        diagnostics = checkpoint_diagnostics(checkpoints)
+        # what each fitter flagged about its fit (e.g. IDM parameters pinned at a bound)
+        diagnostics = {d: p["diagnostics"] for d, p in payloads.items() if p.get("diagnostics")}
         if diagnostics:
             results[s]["diagnostics"] = diagnostics
         for d, sc in scores.items():

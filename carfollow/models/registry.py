@@ -269,9 +269,15 @@ def resolve(ref: str) -> Callable:
 
 def load_policy(path: str | Path) -> Policy:
     """The ready-to-simulate policy stored in a checkpoint of any model kind."""
-    from .checkpoint import load_checkpoint, require_keys
+    from .checkpoint import load_checkpoint
 
-    payload = load_checkpoint(path)
+    return policy_from(load_checkpoint(path), path)
+
+
+def policy_from(payload: dict, path: str | Path = "") -> Policy:
+    """The policy of a checkpoint already loaded (:func:`carfollow.models.checkpoint.load_checkpoint`)."""
+    from .checkpoint import require_keys
+
     kind = get_kind(payload["kind"])
     require_keys(payload, kind.required, path)
     return kind.load(payload)
