@@ -24,7 +24,7 @@ import torch
 
 from ..models.idm_law import PARAM_NAMES, IDMPolicy
 from ..sim.chain import Drivers, simulate_ring
-from ..sim.simulator import kinematic_step
+from ..sim.simulator import advance_speed
 from .network import RING_EDGES
 from .vtypes import params_dict
 
@@ -77,7 +77,7 @@ def ring_with_next_edge_leaders(params: dict, speed0: np.ndarray, position0: np.
             lower = applies.unsqueeze(0) & (a_far < acc)
             binding += int(lower.sum())
             acc = torch.where(lower, a_far, acc)
-        v_next = kinematic_step(v, v_lead - v, gap, v_lead, acc)[0]
+        v_next = advance_speed(v, acc, dt)  # the gap follows from the positions below
         v_next = torch.where(v_next < CREEP_SPEED, torch.zeros_like(v_next), v_next)
         x = x + 0.5 * (v[0] + v_next[0]) * dt  # SUMO's ballistic position update (Eq. 3's trapezoid)
         v = v_next
