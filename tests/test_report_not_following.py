@@ -7,7 +7,9 @@ from carfollow.report import writer as W
 def _entry(rmspe: float, collisions: int, periods: int = 10) -> dict:
     intra = {d: {"spacing_rmspe": rmspe, "speed_rmspe": 0.1, "collisions": collisions, "periods": periods}
              for d in ("D01", "D02")}
-    return {"intra": intra, "fit_seconds": 1.0, "checkpoints": {}}
+    # intra_mean: what the validate stage writes beside the per-driver scores
+    return {"intra": intra, "intra_mean": {"spacing_rmspe": {"mean": rmspe, "std": 0.0}}, "fit_seconds": 1.0,
+            "checkpoints": {}}
 
 
 def test_models_that_collide_or_lose_to_zero_acceleration_are_named_with_why():

@@ -40,13 +40,6 @@ def inter_driver(ds: Dataset, checkpoints: dict[str, str], drivers: list[str]) -
     return out
 
 
-def off_diagonal_mean(matrix: np.ndarray) -> float:
-    D = matrix.shape[0]
-    if D < 2:
-        return float("nan")
-    return float(matrix[~np.eye(D, dtype=bool)].mean())
-
-
 def table4(matrix: np.ndarray, drivers: list[str], styles: dict[str, str]) -> dict[str, dict[str, float]]:
     """Mean inter-driver error by calibration style (rows) x validation style (columns), i != j."""
     labels = ("aggressive", "conservative")

@@ -13,7 +13,7 @@ from ..analysis import seeds as S
 from ..analysis import uncertainty as U
 from ..analysis.uncertainty import mean_ci
 from ..data.dataset import Dataset
-from ..models import get_kind, load_checkpoint
+from ..models import all_kinds, get_kind, load_checkpoint
 from . import figures as F
 
 log = logging.getLogger(__name__)
@@ -52,11 +52,6 @@ def training_payload(results: dict, model: str, driver: str) -> dict | None:
     return load_checkpoint(entry["checkpoints"][driver])
 
 
-#: Figure 6's model when ``figure6_model`` is empty or did not run: the paper's (DDPGs), else the
-#: first DDPG variant that ran.
-FIGURE6_PREFERENCE = ("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt")
-
-
 def _episodic(entry: dict) -> bool:
     """Whether a model's kind fits by episodes (Figure 6 draws their training curves)."""
     try:
@@ -72,7 +67,9 @@ def figure6_model(results: dict, wanted: str | None) -> str | None:
     if wanted and wanted in models:
         return wanted
     ddpg = [m for m in models if _episodic(models[m])]
-    choice = next((m for m in FIGURE6_PREFERENCE if m in ddpg), ddpg[0] if ddpg else None)
+    # the episodic kinds' own models in their declared order (the paper's DDPGs first), else any that ran
+    preference = [m for k in all_kinds() if k.episodic for m in k.models]
+    choice = next((m for m in preference if m in ddpg), ddpg[0] if ddpg else None)
     if wanted:
         log.warning("figure6_model=%s did not run; Figure 6 shows %s", wanted, choice or "nothing (no DDPG model ran)")
     return choice
@@ -180,26 +177,29 @@ def _interval_note(results: dict) -> str:
 NOT_FOLLOWING_COLLISIONS = 0.10
 
 
-def _mean_intra_spacing(r: dict) -> float | None:
-    """Intra-driver spacing RMSPE averaged over drivers, then over distinct seeds."""
-    per_seed = [np.nanmean([v["spacing_rmspe"] for v in (sr.get("intra") or {}).values() if v])
-                for sr in S.distinct_seeds(r) if sr.get("intra")]
-    per_seed = [v for v in per_seed if np.isfinite(v)]
-    return float(np.mean(per_seed)) if per_seed else None
+def _mean_intra_spacing(results: dict, name: str, r: dict) -> float | None:
+    """The intra-driver spacing RMSPE the headline prints for a model or reference row: the
+    comparison's mean (over drivers, each averaged over its seeds), else the run's own mean."""
+    got = ((results.get("comparison") or {}).get("ci") or {}).get(name, {}).get("intra_spacing_rmspe")
+    if got and got.get("mean") is not None:
+        return float(got["mean"])
+    own = (r.get("intra_mean") or {}).get("spacing_rmspe")
+    return float(own["mean"]) if own and own.get("mean") is not None else None
 
 
 def not_following(results: dict) -> dict[str, str]:
     """Models that have not learnt to follow at this run's size, with why: more than 10 % of their
     validation periods collide, or their spacing RMSPE is above zero acceleration's."""
     floors = results.get("floors") or {}
+    zero_name = "zero_acceleration" if "zero_acceleration" in floors else "zero"
     zero = floors.get("zero_acceleration") or results["models"].get("zero")
-    zero_err = _mean_intra_spacing(zero) if zero else None
+    zero_err = _mean_intra_spacing(results, zero_name, zero) if zero else None
     out = {}
     for m, r in results["models"].items():
         if m == "zero":
             continue
         coll, n = S.intra_collisions(r)
-        err = _mean_intra_spacing(r)
+        err = _mean_intra_spacing(results, m, r)
         why = []
         if n and coll > NOT_FOLLOWING_COLLISIONS * n:
             why.append(f"collides in {coll}/{n} validation periods")
@@ -210,8 +210,9 @@ def not_following(results: dict) -> dict[str, str]:
     return out
 
 
-def not_following_md(results: dict) -> str:
-    bad = not_following(results)
+def not_following_md(results: dict, bad: dict[str, str] | None = None) -> str:
+    """The note on :func:`not_following`'s models (``bad``: its result, when the caller has it)."""
+    bad = not_following(results) if bad is None else bad
     if not bad:
         return ""
     names = ", ".join(f"{F.label(m)} ({why})" for m, why in bad.items())
@@ -254,7 +255,7 @@ def headline_md(results: dict) -> str:
         lines.append(f"| _reference: {r['label']}_ | {cell(f, r, 'intra', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'intra', 'speed_rmspe')} | {cell(f, r, 'inter', 'spacing_rmspe')} | "
                      f"{cell(f, r, 'inter', 'speed_rmspe')} | {coll}/{n} | – |")
-    note = not_following_md(results)
+    note = not_following_md(results, bad)
     return "\n".join(lines + ([ "", note] if note else []) + references_md(results))
 
 
@@ -679,8 +680,9 @@ def write_report(results: dict, ds: Dataset, out: Path, cfg, figures: bool = Tru
         lines += ["## Spacing MSE and collisions (the car-following benchmarks' figures)", "", real_data_md(results), ""]
     if "fig7" in figs:
         lines += [f"![Figure 7]({figs['fig7']})", ""]
-        if not_following(results):
-            lines += ["_Figure 7: " + not_following_md(results).replace("**", "") + "_", ""]
+        note = not_following_md(results)
+        if note:
+            lines += ["_Figure 7: " + note.replace("**", "") + "_", ""]
     lines += ["## What this run supports", ""]
     lines += [f"- {c}" for c in conclusions(results)]
     data_caveat = ("the synthetic drivers are generated by a delayed, noisy Gipps-type process (docs/data.md), "
