@@ -217,9 +217,12 @@ def not_following_md(results: dict, bad: dict[str, str] | None = None) -> str:
     if not bad:
         return ""
     names = ", ".join(f"{F.label(m)} ({why})" for m, why in bad.items())
-    return (f"**Not following at this size**: {names}. With this profile's training these models have not learnt "
-            "to follow their leader, so their rows say nothing about the model itself; the paper's scale "
-            "(`make reproduce`, docs/results-synthetic.md) trains them fully.")
+    # the same words must fit a quick run (too few episodes) and the paper's scale (agents that failed)
+    return (f"**Not following at this size**: {names}. With this run's training these models have not learnt "
+            "to follow their leader on every driver, so their means speak of failed agents rather than of the "
+            "model's fit (the medians beside them show how many drivers followed). After a small profile's few "
+            "episodes that is expected; at the paper's scale (`make reproduce`, docs/results-synthetic.md) it is "
+            "the model's own result.")
 
 
 def headline_md(results: dict) -> str:
