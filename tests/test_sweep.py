@@ -23,9 +23,14 @@ def test_interrupted_sweep_ends_the_launchers_workers(tmp_path, worker):
             time.sleep(0.02)
         os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=ctrl_c_once_the_worker_runs, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt):
-        run_in_group([sys.executable, "-c", LAUNCHER, str(pidfile), worker], grace=1.0)
+    # a shell starts background jobs with SIGINT ignored: make Ctrl-C Python's here, as at a terminal
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=ctrl_c_once_the_worker_runs, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt):
+            run_in_group([sys.executable, "-c", LAUNCHER, str(pidfile), worker], grace=1.0)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     worker = int(pidfile.read_text())
     deadline = time.time() + 10
     while alive(worker) and time.time() < deadline:
