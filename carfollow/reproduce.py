@@ -355,9 +355,27 @@ def device_to_jobs(cfg: DictConfig) -> DictConfig:
     return OmegaConf.merge(cfg, {"launcher_args": [*cfg.launcher_args, f"device={cfg.device}"]})
 
 
+def check_td3_overrides(cfg: DictConfig) -> None:
+    """A run's kind-wide TD3 settings (``overrides.ddpg.policy_delay``) reach only its TD3 models
+    (:func:`carfollow.train.model_node`); a run without one would ignore them, so it is refused."""
+    from .models.ddpg.config import TD3_KEYS
+
+    ddpg = (cfg.overrides or {}).get("ddpg") or {}
+    given = [k for k in TD3_KEYS if k in ddpg]
+    if not given:
+        return
+    for m in cfg.models:
+        node = _compose_train([*sweep.profile_overrides(cfg), f"model={m}"]).model
+        if node.kind == "ddpg" and node.algorithm == "td3":
+            return
+    raise ConfigError(f"overrides.ddpg sets {', '.join(given)}, which only TD3 models read, but no model of "
+                      f"models={list(cfg.models)} is one (e.g. td3_vrt)")
+
+
 def _run(cfg: DictConfig, out: Path) -> dict:
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
+    check_td3_overrides(cfg)
     device_to_jobs(cfg)  # its check, before any work
     out = Path(out).resolve()
     check_folder(cfg, out)

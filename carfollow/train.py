@@ -103,7 +103,15 @@ def model_node(cfg: DictConfig) -> DictConfig:
     for key in cfg.model:
         if OmegaConf.is_interpolation(cfg.model, key):
             node[key] = cfg.model[key]
-    return OmegaConf.merge(node, overrides[cfg.model.kind])  # the typed node rejects unknown keys
+    kind_wide = overrides[cfg.model.kind]
+    merged = OmegaConf.merge(node, kind_wide)  # the typed node rejects unknown keys
+    if cfg.model.kind == "ddpg" and merged.algorithm != "td3":
+        # a run's TD3 settings (``overrides.ddpg.policy_delay``) are for its TD3 models; its DDPG
+        # models, which would refuse them, train as configured (the pipeline checks that one reads them)
+        from .models.ddpg.config import TD3_KEYS
+
+        merged = OmegaConf.merge(node, {k: v for k, v in kind_wide.items() if k not in TD3_KEYS})
+    return merged
 
 
 #: Keys of the train config that cannot change a job's results.

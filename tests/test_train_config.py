@@ -102,3 +102,23 @@ def test_a_job_composes_the_profile_reproduce_runs():
     # a per-driver job of the profile trains the one seed it is given, not the profile's seeds
     one = compose_train(Job("idm", "D01", (1,)).overrides(run))
     assert list(one.seeds) == [] and one.seed == 1 and one.drivers_per_job == 0
+
+
+def test_a_runs_td3_settings_reach_its_td3_models_only():
+    """``overrides.ddpg.policy_delay=3`` in a run of TD3vRT beside DDPG models: the TD3 model reads
+    it, the DDPG models (whose config check refuses TD3 keys) train as configured; a run with no
+    TD3 model is refused before any work, as the setting would be read by none."""
+    from carfollow.errors import ConfigError
+    from carfollow.reproduce import _compose, check_td3_overrides
+    from carfollow.train import model_node
+
+    kind = "++overrides={ddpg:{policy_delay:3,episodes:4}}"
+    td3 = model_node(compose_train(["model=td3_vrt", kind]))
+    ddpg = model_node(compose_train(["model=ddpg_vrt", kind]))
+    assert (td3.policy_delay, td3.episodes) == (3, 4)
+    assert (ddpg.policy_delay, ddpg.episodes) == (2, 4)        # the kind's other settings still apply
+    check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,td3_vrt]", kind]))
+    check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt]",
+                                               "++overrides={ddpg:{episodes:4}}"]))
+    with pytest.raises(ConfigError, match="policy_delay.*no model"):
+        check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,idm]", kind]))
