@@ -159,6 +159,8 @@ class TrainConfig:
     """The profile's adaptivity stage; not read by a job."""
     overwrite: bool = False
     """The profile's report-folder setting; not read by a job."""
+    figure6_model: str = ""
+    """The profile's model of Figure 6; not read by a job."""
 
 
 def default_models() -> list[str]:

@@ -117,7 +117,7 @@ def model_node(cfg: DictConfig) -> DictConfig:
 #: Keys of the train config that cannot change a job's results.
 NOT_RESULTS = ("paths", "threads", "force", "redo_changed", "progress", "overrides", "data.path", "data.name",
                "data.report_suffix", "profile", "name", "description", "models", "job_per_driver", "launcher",
-               "launcher_args", "seed_jobs", "adaptivity", "overwrite")
+               "launcher_args", "seed_jobs", "adaptivity", "overwrite", "figure6_model")
 
 
 def job_modules(kind: str) -> list[str]:

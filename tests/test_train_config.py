@@ -122,3 +122,17 @@ def test_a_runs_td3_settings_reach_its_td3_models_only():
                                                "++overrides={ddpg:{episodes:4}}"]))
     with pytest.raises(ConfigError, match="policy_delay.*no model"):
         check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,idm]", kind]))
+
+
+@pytest.mark.parametrize("profile", sorted(p.stem for p in (Path(__file__).parents[1] / "conf" / "experiment").glob("*.yaml")))
+def test_every_profiles_jobs_compose(profile):
+    """Each calibration job of every profile composes as the pipeline launches it (the job composes
+    the profile too, so a pipeline key a profile sets must be one the train config carries)."""
+    from carfollow.pipeline.sweep import Job
+    from carfollow.reproduce import _compose
+    from carfollow.train import model_node
+
+    run = _compose("reproduce", [f"experiment={profile}"])
+    for model in run.models:
+        job = compose_train(Job(model, "all", tuple(run.seeds) or (0,)).overrides(run))
+        assert model_node(job).name == model
