@@ -42,7 +42,7 @@ reproduce: ## The whole paper at full scale (20 drivers, 100 periods, 60 episode
 reproduce-learners: ## Issue 27: TD3vRT, DDPGvRT-PER and the 3 s windows against IDM, DDPGvRT, RNN (12 drivers, 3 seeds, paper settings; hours; DATA=ngsim_i80 etc.)
 	$(PY) -m carfollow.reproduce experiment=learners data=$(DATA) $(ARGS)
 
-reproduce-quick: ## Every stage of the paper, small (3 seeds; about 13 min on 2 cores, docs/performance.md)
+reproduce-quick: ## Every stage of the paper, small (3 seeds; 5-13 min on 2 cores by the host, docs/performance.md)
 	$(PY) -m carfollow.reproduce experiment=quick data=$(DATA) $(SEED_ARG) $(ARGS)
 
 traffic: ## Learned drivers in traffic (string stability, ring waves, traffic mix, platoons) on REPORT's models (default reports/quick)
