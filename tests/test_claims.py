@@ -111,3 +111,28 @@ def test_learners_beyond_the_paper_against_idm():
     assert "**No**: none of the 4 learned models" in beyond_paper_md(_results(per))
     assert "not testable" in beyond_paper_md(_results({m: v[:4] for m, v in per.items()}))
     assert beyond_paper_md(_results({"ddpg_vrt": base, "idm": base + 0.1})) is None  # the paper's models only
+
+
+def test_pooled_data_shows_the_interval_over_the_periods_the_tests_run_over():
+    """One pooled driver (NGSIM): the tests run over periods, so the claims and the learners' table
+    show each model's interval over periods, never an empty one over the single driver; the speed
+    claim, which would need per-period speed errors (not kept on pooled data), says so."""
+    from carfollow.report.claims import beyond_paper_md
+
+    base = np.linspace(0.2, 0.3, 14)
+    results = _results({"ddpg_vrt": base + 0.1, "idm": base, "td3_vrt": base + 0.05})
+    comp = results["comparison"]
+    comp["unit"], comp["paired_speed"] = "period", []
+    for m, c in comp["ci"].items():
+        c["period_spacing_rmspe"] = {**c["intra_spacing_rmspe"], "low": 0.11, "high": 0.99}
+        for key in ("intra_spacing_rmspe", "intra_speed_rmspe"):  # one driver: no interval over drivers
+            c[key] = {"mean": c[key]["mean"], "low": float("nan"), "high": float("nan")}
+    rows = {r[0]: r for r in claims(results)}
+    lowest = rows["DDPGvRT has the lowest intra-driver spacing error of all models (Fig. 7)"]
+    assert "[0.110, 0.990]" in lowest[2] and "–" not in lowest[2]
+    speed = rows["DDPGvRT has the lowest intra-driver speed error of all models (Fig. 7)"]
+    assert "per-period speed errors" in speed[2] and speed[-1] == "not run"
+    figure = rows["DDPGvRT's spacing and speed errors are 18 % and 5 % (abstract)"]
+    assert figure[2].startswith("spacing 0.350, speed") and "[" not in figure[2]   # the pooled value, no interval
+    table = beyond_paper_md(results)
+    assert "[0.110, 0.990]" in table and "[–, –]" not in table

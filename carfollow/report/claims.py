@@ -38,7 +38,16 @@ def _num(x, digits: int = 3) -> str:
 def _ci(c: dict | None, digits: int = 3) -> str:
     if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
         return "–"
-    return f"{_num(c['mean'], digits)} [{_num(c.get('low'), digits)}, {_num(c.get('high'), digits)}]"
+    low, high = c.get("low"), c.get("high")
+    if all(x is None or not np.isfinite(x) for x in (low, high)):  # one value (one pooled driver): no interval
+        return _num(c["mean"], digits)
+    return f"{_num(c['mean'], digits)} [{_num(low, digits)}, {_num(high, digits)}]"
+
+
+def unit_key(comp: dict, key: str) -> str:
+    """The interval over the units the paired tests run over: on pooled data (unit ``period``) the
+    intra-driver spacing error per period, where the driver's own interval (one driver) has none."""
+    return "period_spacing_rmspe" if comp.get("unit") == "period" and key == "intra_spacing_rmspe" else key
 
 
 def _p(row: dict, holm: bool) -> str:
@@ -70,7 +79,7 @@ class _Table:
         self.rows: list[tuple[str, ...]] = []
 
     def ci_of(self, model: str, key: str = "intra_spacing_rmspe") -> str:
-        return f"{F.label(model)} {_ci((self.ci.get(model) or {}).get(key))}"
+        return f"{F.label(model)} {_ci((self.ci.get(model) or {}).get(unit_key(self.comp, key)))}"
 
     def add(self, claim: str, paper: str, ours: str, test: str, p: str, verdict: str,
             floor: tuple[int, int] | None = None) -> None:
@@ -92,9 +101,12 @@ class _Table:
         rows = self.comp.get(family) or []
         mine = [U.from_side(r, model) for r in rows if model in (r["a"], r["b"]) and not r.get("reference_row")]
         if model not in self.models or not mine:
-            return self.not_run(claim, paper, f"{F.label(model)} and another model")
+            pooled_speed = (self.unit == "period" and family == "paired_speed" and model in self.models
+                            and len(self.models) > 1)
+            return self.not_run(claim, paper, "per-period speed errors, which pooled data does not keep"
+                                if pooled_speed else f"{F.label(model)} and another model")
         others = [r["b"] for r in mine]
-        best = min(others, key=lambda m: (self.ci.get(m) or {}).get(key, {}).get("mean", math.inf))
+        best = min(others, key=lambda m: (self.ci.get(m) or {}).get(unit_key(self.comp, key), {}).get("mean", math.inf))
         worse = [F.label(r["b"]) for r in mine if r["verdict"] == "worse"]
         tied = [F.label(r["b"]) for r in mine if r["verdict"] == "not distinguishable"]
         verdict = "contradicted" if worse else "not reproduced" if tied else "reproduced"
@@ -280,9 +292,9 @@ def beyond_paper(results: dict) -> list[dict]:
             row = _pair(comp.get("paired") or [], m, y) if y in models else None
             if row is None:
                 continue
+            key = unit_key(comp, "intra_spacing_rmspe")
             rows.append({"model": m, "against": y, "row": row, "collisions": intra,
-                         "ours": (ci.get(m) or {}).get("intra_spacing_rmspe"),
-                         "theirs": (ci.get(y) or {}).get("intra_spacing_rmspe")})
+                         "ours": (ci.get(m) or {}).get(key), "theirs": (ci.get(y) or {}).get(key)})
     return rows
 
 
