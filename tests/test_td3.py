@@ -64,6 +64,7 @@ class Reference:
         g = torch.Generator().manual_seed(200 + k)
         self.normals = torch.cat([torch.randn(BLOCK, N, generator=g) for _ in range(4)])
         self.updates = 0
+        self.critic1_losses = []
 
     def net(self, i, flat, x):
         p = mlp_views(flat.unsqueeze(0), self.shapes[i])
@@ -79,7 +80,9 @@ class Reference:
             y = rows[:, cols.reward] + GAMMA * (1 - rows[:, cols.terminated]) * q2
         x = rows[:, cols.critic_input]
         q1 = self.net(1, self.online[1], x)
-        loss = (w * (q1 - y) ** 2).mean() + (w * (self.net(2, self.online[2], x) - y) ** 2).mean()
+        loss1 = (w * (q1 - y) ** 2).mean()
+        self.critic1_losses.append(float(loss1))  # what the learner logs: importance-weighted, as minimised
+        loss = loss1 + (w * (self.net(2, self.online[2], x) - y) ** 2).mean()
         self.critic_opt.zero_grad()
         loss.backward()
         self.critic_opt.step()
@@ -130,6 +133,9 @@ def test_td3_update_matches_autograd_and_masked_agents_do_not_move():
     assert learner.actor_clock.steps.tolist() == [3, 3, 2]
     stats = learner.take_stats()
     assert stats["updates"].tolist() == [7, 7, 5] and stats["actor_updates"].tolist() == [3, 3, 2]
+    # the logged critic loss is the one minimised, importance weights included (prioritized replay)
+    torch.testing.assert_close(stats["critic_loss"], torch.tensor([sum(r.critic1_losses) / len(r.critic1_losses)
+                                                                   for r in refs]), atol=1e-5, rtol=1e-4)
 
 
 def test_targets_use_the_smaller_critic_and_clipped_smoothing():

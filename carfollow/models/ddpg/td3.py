@@ -118,7 +118,8 @@ class TD3Learner:
             _, _, g2 = critic_grads(self.nets.critic2, x, y, w)
             self.critic_opt.step(self._critic_params, torch.cat([g1, g2], dim=1), mask, self.clock.tick(mask))
             delayed = (self.clock.steps.remainder(self.policy_delay) == 0) & mask
-            stats = torch.cat([diff.square().mean(2), q.mean(2)], dim=1)
+            loss = diff.square() if w is None else diff.square().mul_(w)  # the loss critic 1 minimises
+            stats = torch.cat([loss.mean(2), q.mean(2)], dim=1)
             self.stats[:, :2].addcmul_(stats, self._mask_w)
             if bool(delayed.any()):
                 q_pi, g_actor = actor_grads(self.nets.actor, self.nets.critic, rows[:, actor_input],
