@@ -355,27 +355,33 @@ def device_to_jobs(cfg: DictConfig) -> DictConfig:
     return OmegaConf.merge(cfg, {"launcher_args": [*cfg.launcher_args, f"device={cfg.device}"]})
 
 
-def check_td3_overrides(cfg: DictConfig) -> None:
-    """A run's kind-wide TD3 settings (``overrides.ddpg.policy_delay``) reach only its TD3 models
-    (:func:`carfollow.train.model_node`); a run without one would ignore them, so it is refused."""
-    from .models.ddpg.config import TD3_KEYS
+def check_kind_overrides(cfg: DictConfig) -> None:
+    """A run's kind-wide settings (``overrides.<kind>``) skip the models of the kind that do not
+    read them (:attr:`~carfollow.models.registry.ModelKind.unread`: DDPG models, TD3's
+    ``policy_delay``); a setting that no model of the run reads would be ignored, so the run is
+    refused. A kind with no model in the run is not checked (a profile's settings for the kinds
+    a run of some of its models leaves out)."""
+    from .train import model_node
 
-    ddpg = (cfg.overrides or {}).get("ddpg") or {}
-    given = [k for k in TD3_KEYS if k in ddpg]
-    if not given:
+    checked = {k: v for k, v in (cfg.overrides or {}).items() if v and get_kind(k).unread is not None}
+    if not checked:
         return
-    for m in cfg.models:
-        node = _compose_train([*sweep.profile_overrides(cfg), f"model={m}"]).model
-        if node.kind == "ddpg" and node.algorithm == "td3":
-            return
-    raise ConfigError(f"overrides.ddpg sets {', '.join(given)}, which only TD3 models read, but no model of "
-                      f"models={list(cfg.models)} is one (e.g. td3_vrt)")
+    nodes = {m: model_node(_compose_train([*sweep.profile_overrides(cfg), f"model={m}",
+                                           sweep.kind_overrides(cfg.overrides)])) for m in cfg.models}
+    for kind_name, settings in checked.items():
+        unread = get_kind(kind_name).unread
+        mine = [m for m, node in nodes.items() if node.kind == kind_name]
+        ignored = set(settings).intersection(*(set(unread(nodes[m])) for m in mine)) if mine else set()
+        if ignored:
+            raise ConfigError(f"overrides.{kind_name} sets {', '.join(sorted(ignored))}, which no model of "
+                              f"models={list(cfg.models)} reads (its {kind_name} models {', '.join(mine)} do not): "
+                              "add a model that reads it or drop the setting")
 
 
 def _run(cfg: DictConfig, out: Path) -> dict:
     prepare_process(cfg.threads)
     reject_unknown_keys(cfg)
-    check_td3_overrides(cfg)
+    check_kind_overrides(cfg)
     device_to_jobs(cfg)  # its check, before any work
     out = Path(out).resolve()
     check_folder(cfg, out)

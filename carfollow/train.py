@@ -105,12 +105,13 @@ def model_node(cfg: DictConfig) -> DictConfig:
             node[key] = cfg.model[key]
     kind_wide = overrides[cfg.model.kind]
     merged = OmegaConf.merge(node, kind_wide)  # the typed node rejects unknown keys
-    if cfg.model.kind == "ddpg" and merged.algorithm != "td3":
-        # a run's TD3 settings (``overrides.ddpg.policy_delay``) are for its TD3 models; its DDPG
-        # models, which would refuse them, train as configured (the pipeline checks that one reads them)
-        from .models.ddpg.config import TD3_KEYS
-
-        merged = OmegaConf.merge(node, {k: v for k, v in kind_wide.items() if k not in TD3_KEYS})
+    unread = get_kind(cfg.model.kind).unread
+    skip = set(unread(merged)) & set(kind_wide) if unread else set()
+    if skip:
+        # a run's settings for some of the kind's models (``overrides.ddpg.policy_delay``, TD3's);
+        # the others, whose config check may refuse them, train as configured (the pipeline checks
+        # that some model reads them)
+        merged = OmegaConf.merge(node, {k: v for k, v in kind_wide.items() if k not in skip})
     return merged
 
 

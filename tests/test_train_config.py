@@ -107,9 +107,10 @@ def test_a_job_composes_the_profile_reproduce_runs():
 def test_a_runs_td3_settings_reach_its_td3_models_only():
     """``overrides.ddpg.policy_delay=3`` in a run of TD3vRT beside DDPG models: the TD3 model reads
     it, the DDPG models (whose config check refuses TD3 keys) train as configured; a run with no
-    TD3 model is refused before any work, as the setting would be read by none."""
+    TD3 model but DDPG ones is refused before any work, as the setting would be read by none (a run
+    without DDPG models leaves the kind's settings alone, as it does a profile's)."""
     from carfollow.errors import ConfigError
-    from carfollow.reproduce import _compose, check_td3_overrides
+    from carfollow.reproduce import _compose, check_kind_overrides
     from carfollow.train import model_node
 
     kind = "++overrides={ddpg:{policy_delay:3,episodes:4}}"
@@ -117,11 +118,12 @@ def test_a_runs_td3_settings_reach_its_td3_models_only():
     ddpg = model_node(compose_train(["model=ddpg_vrt", kind]))
     assert (td3.policy_delay, td3.episodes) == (3, 4)
     assert (ddpg.policy_delay, ddpg.episodes) == (2, 4)        # the kind's other settings still apply
-    check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,td3_vrt]", kind]))
-    check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt]",
+    check_kind_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,td3_vrt]", kind]))
+    check_kind_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt]",
                                                "++overrides={ddpg:{episodes:4}}"]))
-    with pytest.raises(ConfigError, match="policy_delay.*no model"):
-        check_td3_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,idm]", kind]))
+    with pytest.raises(ConfigError, match=r"overrides.ddpg sets policy_delay, which no model.*ddpg_vrt do not"):
+        check_kind_overrides(_compose("reproduce", ["experiment=tiny", "models=[ddpg_vrt,idm]", kind]))
+    check_kind_overrides(_compose("reproduce", ["experiment=tiny", "models=[idm]", kind]))
 
 
 @pytest.mark.parametrize("profile", sorted(p.stem for p in (Path(__file__).parents[1] / "conf" / "experiment").glob("*.yaml")))

@@ -202,6 +202,12 @@ class ModelKind:
     reference: str | None = None
     """The report's reference row the kind's models stand for (zero: ``zero_acceleration``): a run
     that fits the kind shows it once, as a model."""
+    unread: Callable[[Any], Sequence[str]] | None = None
+    """``unread(node)``: keys of the kind's schema that the model config ``node`` does not read
+    (DDPG: TD3's settings, unless ``algorithm: td3``). A run's kind-wide settings
+    (``overrides.<kind>``) skip them for that model (:func:`carfollow.train.model_node`), and a
+    run where no model of the kind reads a key it sets is refused before any work
+    (:func:`carfollow.reproduce.check_kind_overrides`). None: every model reads every key."""
 
     @property
     def modules(self) -> list[str]:

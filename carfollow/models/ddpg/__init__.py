@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..checkpoint import check_owner, load_checkpoint
 from ..registry import FitTask, ModelKind, register, safe_name
-from .config import DDPGConfig, check_config
+from .config import DDPGConfig, check_config, unread_keys
 from .networks import DDPGPolicy, batched_mlp_from_state
 from .trainer import BatchTrainer, config_changes
 
@@ -103,6 +103,6 @@ KIND = register(ModelKind("ddpg", DDPGConfig, fit, load,
                           models=("ddpg_s", "ddpg_v", "ddpg_vrt", "ddpg_srt"), episodic=True,
                           reaction_time={"ddpg_srt": "ddpg_s"}, policy=DDPGPolicy, stack=stack,
                           extra_results={"selection": "carfollow.analysis.selection_rules:selection_rules"},
-                          adaptive=True))
+                          adaptive=True, unread=unread_keys))
 
 __all__ = ["KIND", "BatchTrainer", "DDPGConfig", "DDPGPolicy", "fit", "fit_many", "load"]

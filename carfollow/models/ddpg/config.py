@@ -15,6 +15,12 @@ TD3_KEYS = ("policy_noise", "noise_clip", "policy_delay")
 REPLAYS = ("uniform", "prioritized")
 
 
+def unread_keys(cfg) -> tuple[str, ...]:
+    """The settings a model config does not read (:attr:`~carfollow.models.registry.ModelKind.unread`):
+    TD3's, unless it is a TD3 learner."""
+    return () if cfg.algorithm == "td3" else TD3_KEYS
+
+
 @dataclass
 class DDPGConfig:
     kind: str = "ddpg"
