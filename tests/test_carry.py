@@ -3,6 +3,7 @@
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,18 @@ pytestmark = pytest.mark.skipif(not all(shutil.which(t) for t in ("xz", "tar", "
 
 def _run(*args, check=True, **env):
     return subprocess.run(["bash", str(TOOL), *map(str, args)], capture_output=True, text=True, check=check,
-                          env={**os.environ, **env})
+                          env={**os.environ, "PYTHON": sys.executable, **env})
+
+
+#: numpy's AVX2 kernels: drivers written so are the bytes any x86 machine can write again
+AVX2 = {"NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL"}
+
+
+def _drivers(out: Path, seed: int = 1) -> Path:
+    subprocess.run([sys.executable, "-m", "data_synth", "--out", str(out), "--drivers", "2", "--periods", "4",
+                    "--calibration", "3", "--trip-seconds", "300", "--seed", str(seed), "--quiet"],
+                   check=True, env={**os.environ, **AVX2}, cwd=TOOL.parents[1])
+    return out
 
 
 def _job(root: Path, model: str, finished: bool) -> Path:
@@ -33,10 +45,11 @@ def _job(root: Path, model: str, finished: bool) -> Path:
 def test_pack_keeps_what_resumes_and_unpacks_into_any_empty_folder(tmp_path):
     run = tmp_path / "report"
     done, adapt, busy = _job(run, "ddpg_s", True), _job(run, "ddpg_vrt", True), _job(run, "ddpg_srt", False)
-    synth = run / "data" / "synthetic-d4-p10-s0"  # generated: the resumed run writes it again
-    synth.mkdir(parents=True)
-    (synth / "config.json").write_text('{"drivers": 4, "aggressive_fraction": 0.5}')
-    (synth / "dataset.parquet").write_bytes(b"rows")
+    synth = _drivers(run / "data" / "synthetic-d2-p4-s1")  # generated: unpack writes it again
+    generated = {f.name: f.read_bytes() for f in synth.iterdir()}
+    user = run / "data" / "my-drivers"  # not the generator's: packed as it is
+    user.mkdir()
+    (user / "dataset.parquet").write_bytes(b"rows")
     (run / "stages").mkdir()
     (run / "stages" / "run.json").write_text("{}")
     (run / "stages" / "run.lock").write_text("1")
@@ -61,5 +74,26 @@ def test_pack_keeps_what_resumes_and_unpacks_into_any_empty_folder(tmp_path):
     assert (busy / "train_state" / "batch-0.pt").read_bytes() == state
     assert not [p for p in rel if p.endswith(".lock")]
     assert "stages/run.json" in rel
-    assert not [p for p in rel if p.startswith("data/")]
+    assert (run / "data" / "my-drivers" / "dataset.parquet").read_bytes() == b"rows"
+    # written again from their seed, byte for byte, with numpy's default kernels or else its AVX2 ones
+    assert {f.name: f.read_bytes() for f in (run / synth.relative_to(tmp_path / "report")).iterdir()} == generated
+    assert "carry-data.sha1" not in rel
     assert "not empty" in _run("unpack", out, run, check=False).stderr  # nothing is overwritten
+
+
+def test_drivers_that_come_out_otherwise_are_refused_and_nothing_is_unpacked(tmp_path):
+    """The jobs of a carried run hold the drivers' hash: drivers that this machine writes otherwise
+    would refit every job, so unpack refuses instead of handing over a run that starts again."""
+    run = tmp_path / "report"
+    synth = _drivers(run / "data" / "synthetic-d2-p4-s1")
+    (synth / "dataset.parquet").write_bytes((synth / "dataset.parquet").read_bytes() + b"\0")  # not the seed's
+    _job(run, "ddpg_s", False)
+    out = tmp_path / "carry" / "run"
+    _run("pack", run, out)
+    target = tmp_path / "new"
+    target.mkdir()
+    done = _run("unpack", out, target, check=False)
+    assert done.returncode == 3 and "synthetic-d2-p4-s1: the drivers this machine writes" in done.stderr
+    assert not any(target.iterdir()) and sorted(p.name for p in tmp_path.iterdir()) == ["carry", "new", "report"]  # no staging folder left
+    done = _run("unpack", out, tmp_path / "new2", check=False, PYTHON="/nonexistent/python")
+    assert done.returncode == 2 and "make setup" in done.stderr and not (tmp_path / "new2").exists()

@@ -7,10 +7,16 @@
 # (checkpoints, metrics, fingerprints, TensorBoard logs, the DDPG trainers' states). Left out: lock
 # files; the trainer states of DDPG jobs whose every policy is written (a finished job never reads
 # them again; a policy checkpoint holds the critic the adaptivity retraining starts from); and the
-# generated synthetic drivers (data/<name>/ with the generator's config.json), which the resumed
-# run writes again from their seed, byte for byte (every job's fingerprint holds the data's hash,
-# so data that came out otherwise would refit the jobs, never mix with them). Parts stay under
-# 2 MB each (PART_SIZE), the largest file a repository takes here.
+# generated synthetic drivers (data/<name>/dataset.parquet and drivers.csv beside the generator's
+# config.json, which is packed), 18 MB at the paper's scale. The pack records their sha1
+# (carry-data.sha1) and unpack writes them again from config.json with data_synth, then checks
+# them: every job's fingerprint holds the data's hash, so drivers that came out otherwise would
+# refit every job. They do come out otherwise on another CPU: numpy picks its SIMD kernels (exp,
+# sin, ...) by CPU, and its AVX-512 ones round a few values differently in the last bit; so unpack
+# tries numpy's default kernels and then its AVX2 ones (NPY_DISABLE_CPU_FEATURES, numpy >= 2.0
+# names), and refuses, leaving nothing half done, if neither gives the packed bytes. Parts stay
+# under 2 MB each (PART_SIZE), the largest file a repository takes here. Unpack needs the
+# package's Python (PYTHON, default .venv/bin/python, run from the repository root: make setup).
 # The code must be the commit the run started with, or one that changed none of the files its jobs
 # ran (each job's fingerprint names them; a changed one refits that job). It may be unpacked into
 # any empty folder: the pipeline finds the jobs' checkpoints where the folder is now.
@@ -28,13 +34,18 @@ pack)
     job=$(dirname "$state")
     [ -f "$job/metrics.json" ] && realpath --relative-to="$run" "$state" >> "$exclude"
   done
+  manifest=$(mktemp -d)
   for data in "$run"/data/*/; do
-    [ -f "$data/dataset.parquet" ] && grep -qs '"aggressive_fraction"' "$data/config.json" &&
-      realpath --relative-to="$run" "$data" >> "$exclude"
+    if [ -f "$data/dataset.parquet" ] && grep -qs '"aggressive_fraction"' "$data/config.json"; then
+      rel=$(realpath --relative-to="$run" "$data")
+      (cd "$run" && sha1sum "$rel"/*) >> "$manifest/carry-data.sha1"
+      for f in dataset.parquet drivers.csv; do echo "$rel/$f" >> "$exclude"; done
+    fi
   done
   mkdir -p "$(dirname "$out")"
-  tar -C "$run" -X "$exclude" -cf - . | xz -T0 -6 | split -b "${PART_SIZE:-1900k}" - "$out.tar.xz.part-"
-  rm -f "$exclude"
+  [ -f "$manifest/carry-data.sha1" ] && extra=(-C "$manifest" carry-data.sha1) || extra=()
+  tar -C "$run" -X "$exclude" -cf - . "${extra[@]}" | xz -T0 -6 | split -b "${PART_SIZE:-1900k}" - "$out.tar.xz.part-"
+  rm -rf "$exclude" "$manifest"
   ls -la "$out".tar.xz.part-*
   ;;
 unpack)
@@ -43,8 +54,40 @@ unpack)
   if [ -e "$run" ] && [ -n "$(ls -A "$run")" ]; then
     echo "error: $run exists and is not empty; unpack into a new folder" >&2; exit 2
   fi
-  mkdir -p "$run"
-  cat "$out".tar.xz.part-* | xz -d | tar -C "$run" -xf -
+  python=${PYTHON:-.venv/bin/python}
+  # unpacked beside RUN_DIR first and moved into place once the drivers check out
+  mkdir -p "$(dirname "$run")"; stage=$(mktemp -d "$(dirname "$(realpath -m "$run")")/.unpack-XXXXXX")
+  trap 'rm -rf "$stage"' EXIT
+  cat "$out".tar.xz.part-* | xz -d | tar -C "$stage" -xf -
+  if [ -f "$stage/carry-data.sha1" ]; then
+    "$python" -c 'import data_synth' 2>/dev/null ||
+      { echo "error: $python cannot import data_synth: run make setup first, or set PYTHON" >&2; exit 2; }
+    for rel in $(awk '{print $2}' "$stage/carry-data.sha1" | xargs -n1 dirname | sort -u); do
+      args=$("$python" - "$stage/$rel/config.json" <<'PY'
+import json, sys
+c = json.load(open(sys.argv[1]))
+keys = ("seed", "drivers", "periods", "calibration", "aggressive_fraction", "trip_seconds", "spread")
+print(" ".join(f"--{k.replace('_', '-')} {c[k]}" for k in keys))
+PY
+)
+      ok=
+      for simd in "" "X86_V4 AVX512_ICL"; do
+        echo "writing $rel again from its seed (numpy kernels: ${simd:+without }${simd:-default})"
+        rm -rf "$stage/.regen"
+        env ${simd:+NPY_DISABLE_CPU_FEATURES="$simd"} "$python" -m data_synth --out "$stage/.regen/d" --quiet $args
+        if (cd "$stage/.regen" && grep " $rel/" "$stage/carry-data.sha1" | sed "s| $rel/| d/|" | sha1sum --quiet -c -) >/dev/null 2>&1; then
+          mv "$stage/.regen/d/dataset.parquet" "$stage/.regen/d/drivers.csv" "$stage/$rel/"; ok=1; break
+        fi
+      done
+      rm -rf "$stage/.regen"
+      [ -n "$ok" ] || { echo "error: $rel: the drivers this machine writes from their seed are not the packed ones" \
+        "(another CPU's numpy kernels), and every resumed job would refit from nothing; nothing was unpacked." \
+        "Unpack on a machine like the one that started the run, or start the run afresh" >&2; exit 3; }
+    done
+    rm "$stage/carry-data.sha1"
+  fi
+  [ -d "$run" ] && rmdir "$run"
+  mv "$stage" "$run"; trap - EXIT
   echo "unpacked into $run"
   ;;
 *) echo "usage: $0 pack RUN_DIR OUT_PREFIX | unpack OUT_PREFIX RUN_DIR" >&2; exit 2;;
