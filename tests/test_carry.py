@@ -50,6 +50,10 @@ def test_pack_keeps_what_resumes_and_unpacks_into_any_empty_folder(tmp_path):
     user = run / "data" / "my-drivers"  # not the generator's: packed as it is
     user.mkdir()
     (user / "dataset.parquet").write_bytes(b"rows")
+    platoons = run / "data" / "platoons"  # the generator's platoon runs: packed as they are too
+    platoons.mkdir()
+    (platoons / "config.json").write_text('{"generator": {"aggressive_fraction": 0.5}, "platoons": {"runs": 2}}')
+    (platoons / "dataset.parquet").write_bytes(b"platoon rows")
     (run / "stages").mkdir()
     (run / "stages" / "run.json").write_text("{}")
     (run / "stages" / "run.lock").write_text("1")
@@ -75,6 +79,7 @@ def test_pack_keeps_what_resumes_and_unpacks_into_any_empty_folder(tmp_path):
     assert not [p for p in rel if p.endswith(".lock")]
     assert "stages/run.json" in rel
     assert (run / "data" / "my-drivers" / "dataset.parquet").read_bytes() == b"rows"
+    assert (run / "data" / "platoons" / "dataset.parquet").read_bytes() == b"platoon rows"
     # written again from their seed, byte for byte, with numpy's default kernels or else its AVX2 ones
     assert {f.name: f.read_bytes() for f in (run / synth.relative_to(tmp_path / "report")).iterdir()} == generated
     assert "carry-data.sha1" not in rel

@@ -36,7 +36,9 @@ pack)
   done
   manifest=$(mktemp -d)
   for data in "$run"/data/*/; do
-    if [ -f "$data/dataset.parquet" ] && grep -qs '"aggressive_fraction"' "$data/config.json"; then
+    # the generator's drivers (not its platoon runs, which unpack would not know how to write again)
+    if [ -f "$data/dataset.parquet" ] && grep -qs '"aggressive_fraction"' "$data/config.json" &&
+       ! grep -qs '"platoons"' "$data/config.json"; then
       rel=$(realpath --relative-to="$run" "$data")
       (cd "$run" && sha1sum "$rel"/*) >> "$manifest/carry-data.sha1"
       for f in dataset.parquet drivers.csv; do echo "$rel/$f" >> "$exclude"; done
