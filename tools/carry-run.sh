@@ -76,7 +76,7 @@ PY
       for simd in "" "X86_V4 AVX512_ICL"; do
         echo "writing $rel again from its seed (numpy kernels: ${simd:+without }${simd:-default})"
         rm -rf "$stage/.regen"
-        env ${simd:+NPY_DISABLE_CPU_FEATURES="$simd"} "$python" -m data_synth --out "$stage/.regen/d" --quiet $args
+        env -u NPY_DISABLE_CPU_FEATURES ${simd:+NPY_DISABLE_CPU_FEATURES="$simd"} "$python" -m data_synth --out "$stage/.regen/d" --quiet $args
         if (cd "$stage/.regen" && grep " $rel/" "$stage/carry-data.sha1" | sed "s| $rel/| d/|" | sha1sum --quiet -c -) >/dev/null 2>&1; then
           mv "$stage/.regen/d/dataset.parquet" "$stage/.regen/d/drivers.csv" "$stage/$rel/"; ok=1; break
         fi
