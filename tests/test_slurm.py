@@ -12,6 +12,7 @@ command is run again. The uncancelled run it is held against is the local launch
 seed and unsplit: the split run's numbers must be the unsplit run's.
 """
 
+import fcntl
 import json
 import os
 import shutil
@@ -117,6 +118,23 @@ def ddpg_block0_task(out: Path) -> str | None:
     return None
 
 
+def wait_released(lock: Path, timeout: float = 120.0) -> None:
+    """Wait until no process holds ``lock`` (a job folder's ``job.lock``): sacct says CANCELLED,
+    and with it the sweep fails, before slurmd has reaped the killed job's processes (seen in CI:
+    the rerun was refused because the cancelled job still held its folder), so a rerun waits for
+    the job to be gone, as a user would."""
+    deadline = time.monotonic() + timeout
+    with open(lock, "rb") as f:
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(f, fcntl.LOCK_UN)
+                return
+            except BlockingIOError:
+                assert time.monotonic() < deadline, f"{lock} still held (pid {lock.read_text()}) {timeout} s after scancel"
+                time.sleep(0.5)
+
+
 @pytest.fixture(scope="module")
 def local_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("local")
@@ -154,6 +172,7 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
             if submitted(out):  # no job of a failed run left running
                 subprocess.run(["scancel", *submitted(out)], timeout=30)
     first_log = (root / "first.log").read_text()
+    wait_released(out / DDPG_JOB / "job.lock")
     again = subprocess.run(command(out), cwd=root, env=run_env(), capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     return {"out": out, "cancelled": cancelled, "first_rc": first_rc, "first_log": first_log,
