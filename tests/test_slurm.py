@@ -12,7 +12,6 @@ command is run again. The uncancelled run it is held against is the local launch
 seed and unsplit: the split run's numbers must be the unsplit run's.
 """
 
-import fcntl
 import json
 import os
 import shutil
@@ -24,6 +23,8 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from carfollow.errors import JobRefused
+from carfollow.ledger import exclusive
 from carfollow.reproduce import run as reproduce
 from carfollow.train import CONF_DIR, slurm_job_id
 
@@ -118,21 +119,19 @@ def ddpg_block0_task(out: Path) -> str | None:
     return None
 
 
-def wait_released(lock: Path, timeout: float = 120.0) -> None:
-    """Wait until no process holds ``lock`` (a job folder's ``job.lock``): sacct says CANCELLED,
-    and with it the sweep fails, before slurmd has reaped the killed job's processes (seen in CI:
-    the rerun was refused because the cancelled job still held its folder), so a rerun waits for
-    the job to be gone, as a user would."""
+def wait_released(job: Path, timeout: float = 120.0) -> None:
+    """Wait until no process holds the job folder's lock (train.py's ``exclusive(<folder>/job)``):
+    sacct says CANCELLED, and with it the sweep fails, before slurmd has reaped the killed job's
+    processes (seen in CI: the rerun was refused because the cancelled job still held its folder),
+    so the rerun waits for the job to be gone, as a user would."""
     deadline = time.monotonic() + timeout
-    with open(lock, "rb") as f:
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                fcntl.flock(f, fcntl.LOCK_UN)
+    while True:
+        try:
+            with exclusive(job):
                 return
-            except BlockingIOError:
-                assert time.monotonic() < deadline, f"{lock} still held (pid {lock.read_text()}) {timeout} s after scancel"
-                time.sleep(0.5)
+        except JobRefused as e:
+            assert time.monotonic() < deadline, f"{e} ({timeout} s after scancel)"
+            time.sleep(0.5)
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +171,7 @@ def slurm_run(cluster, tmp_path_factory) -> dict:
             if submitted(out):  # no job of a failed run left running
                 subprocess.run(["scancel", *submitted(out)], timeout=30)
     first_log = (root / "first.log").read_text()
-    wait_released(out / DDPG_JOB / "job.lock")
+    wait_released(out / DDPG_JOB / "job")
     again = subprocess.run(command(out), cwd=root, env=run_env(), capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     return {"out": out, "cancelled": cancelled, "first_rc": first_rc, "first_log": first_log,
