@@ -1,5 +1,6 @@
 """tools/carry-run.sh: what a packed run keeps and leaves out, and unpacking it into any empty folder."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -102,3 +103,23 @@ def test_drivers_that_come_out_otherwise_are_refused_and_nothing_is_unpacked(tmp
     assert not any(target.iterdir()) and sorted(p.name for p in tmp_path.iterdir()) == ["carry", "new", "report"]  # no staging folder left
     done = _run("unpack", out, tmp_path / "new2", check=False, PYTHON="/nonexistent/python")
     assert done.returncode == 2 and "make setup" in done.stderr and not (tmp_path / "new2").exists()
+
+
+def test_a_refusal_names_the_libraries_that_wrote_the_packed_drivers(tmp_path):
+    """The parquet bytes name the pandas and pyarrow that wrote them, so another pyarrow writes other
+    bytes from the same seed (27.0.0 against 26.0.1): the refusal says what to install."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    run = tmp_path / "report"
+    synth = _drivers(run / "data" / "synthetic-d2-p4-s1")
+    table = pq.read_table(synth / "dataset.parquet")
+    meta = json.loads(table.schema.metadata[b"pandas"])
+    meta["creator"]["version"] = "0.0.1"  # as an older pyarrow would have written them
+    pq.write_table(table.replace_schema_metadata({**table.schema.metadata, b"pandas": json.dumps(meta)}),
+                   synth / "dataset.parquet")
+    _job(run, "ddpg_s", False)
+    out = tmp_path / "carry" / "run"
+    _run("pack", run, out)
+    done = _run("unpack", out, tmp_path / "new", check=False)
+    assert done.returncode == 3 and "written with pyarrow==0.0.1, which this Python lacks" in done.stderr
+    assert "pip install pyarrow==0.0.1" in done.stderr and "pandas==" not in done.stderr  # this one's pandas wrote them
+    assert not (tmp_path / "new").exists()

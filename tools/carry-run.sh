@@ -14,9 +14,13 @@
 # refit every job. They do come out otherwise on another CPU: numpy picks its SIMD kernels (exp,
 # sin, ...) by CPU, and its AVX-512 ones round a few values differently in the last bit; so unpack
 # tries numpy's default kernels and then its AVX2 ones (NPY_DISABLE_CPU_FEATURES, numpy >= 2.0
-# names), and refuses, leaving nothing half done, if neither gives the packed bytes. Parts stay
+# names), and refuses, leaving nothing half done, if neither gives the packed bytes. The bytes also
+# depend on the pandas and pyarrow that write them (the parquet file names both: pyarrow 27.0.0
+# writes other bytes than 26.0.1), so the pack records those (carry-data.versions, read from the
+# packed file) and a refusal names the ones to install where this Python's differ. Parts stay
 # under 2 MB each (PART_SIZE), the largest file a repository takes here. Unpack needs the
-# package's Python (PYTHON, default .venv/bin/python, run from the repository root: make setup).
+# package's Python (PYTHON, default .venv/bin/python, run from the repository root: make setup);
+# pack uses it to read the drivers' writers and packs without them where it cannot.
 # The code must be the commit the run started with, or one that changed none of the files its jobs
 # ran (each job's fingerprint names them; a changed one refits that job). It may be unpacked into
 # any empty folder: the pipeline finds the jobs' checkpoints where the folder is now.
@@ -27,6 +31,7 @@ pack)
   run=${2:?RUN_DIR}; out=${3:?OUT_PREFIX}
   [ -d "$run" ] || { echo "error: $run: no such run folder" >&2; exit 2; }
   ls "$out".tar.xz.part-* >/dev/null 2>&1 && { echo "error: $out.tar.xz.part-* exist; remove them first" >&2; exit 2; }
+  python=${PYTHON:-.venv/bin/python}
   exclude=$(mktemp)
   find "$run" -name '*.lock' -printf '%P\n' > "$exclude"
   # a DDPG job is finished when metrics.json is written (train writes it after every policy)
@@ -41,11 +46,21 @@ pack)
        ! grep -qs '"platoons"' "$data/config.json"; then
       rel=$(realpath --relative-to="$run" "$data")
       (cd "$run" && sha1sum "$rel"/*) >> "$manifest/carry-data.sha1"
+      # the parquet bytes also name the pandas and pyarrow that wrote them: kept so that unpack can
+      # say which to install where this machine's differ (numpy's version is the packing Python's)
+      "$python" - "$data/dataset.parquet" "$rel" >> "$manifest/carry-data.versions" 2>/dev/null <<'PY' || true
+import json, sys
+import numpy, pyarrow.parquet as pq
+meta = json.loads(pq.ParquetFile(sys.argv[1]).schema_arrow.metadata[b"pandas"])
+print(sys.argv[2], f"pyarrow=={meta['creator']['version']}", f"pandas=={meta['pandas_version']}",
+      f"numpy=={numpy.__version__}")
+PY
       for f in dataset.parquet drivers.csv; do echo "$rel/$f" >> "$exclude"; done
     fi
   done
   mkdir -p "$(dirname "$out")"
-  [ -f "$manifest/carry-data.sha1" ] && extra=(-C "$manifest" carry-data.sha1) || extra=()
+  extra=()
+  for f in carry-data.sha1 carry-data.versions; do [ -s "$manifest/$f" ] && extra+=(-C "$manifest" "$f"); done
   tar -C "$run" -X "$exclude" -cf - . "${extra[@]}" | xz -T0 -6 | split -b "${PART_SIZE:-1900k}" - "$out.tar.xz.part-"
   rm -rf "$exclude" "$manifest"
   ls -la "$out".tar.xz.part-*
@@ -82,11 +97,25 @@ PY
         fi
       done
       rm -rf "$stage/.regen"
-      [ -n "$ok" ] || { echo "error: $rel: the drivers this machine writes from their seed are not the packed ones" \
-        "(another CPU's numpy kernels), and every resumed job would refit from nothing; nothing was unpacked." \
-        "Unpack on a machine like the one that started the run, or start the run afresh" >&2; exit 3; }
+      if [ -z "$ok" ]; then
+        # which libraries differ from those that wrote the packed drivers (packs since 2026-12-24)
+        hint=$(grep -s "^$rel " "$stage/carry-data.versions" | cut -d' ' -f2- | "$python" -c '
+import importlib.metadata as md, sys
+want = sys.stdin.read().split()
+print(" ".join(w for w in want if md.version(w.split("==")[0]) != w.split("==")[1]))' 2>/dev/null || true)
+        echo "error: $rel: the drivers this machine writes from their seed are not the packed ones," \
+          "and every resumed job would refit from nothing; nothing was unpacked." >&2
+        if [ -n "$hint" ]; then
+          echo "  they were written with $hint, which this Python lacks: $python -m pip install $hint," \
+            "then unpack again" >&2
+        else
+          echo "  another CPU's numpy kernels write them otherwise: unpack on a machine like the one that" \
+            "started the run, or start the run afresh" >&2
+        fi
+        exit 3
+      fi
     done
-    rm "$stage/carry-data.sha1"
+    rm -f "$stage/carry-data.sha1" "$stage/carry-data.versions"
   fi
   [ -d "$run" ] && rmdir "$run"
   mv "$stage" "$run"; trap - EXIT
