@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import platform
 import sys
 import time
@@ -47,7 +48,7 @@ from .ledger import Stages, exclusive, interrupt_on_signals, read_ledger, write_
 from .models import get_kind
 from .models.checkpoint import content_hash, fit_key
 from .models.registry import label, resolve
-from .pipeline import adaptivity, sweep, validation
+from .pipeline import adaptivity, cores, sweep, validation
 from .pipeline.floors import floors_stage
 from .pipeline.source import dataset_from_config
 from .runtime import prepare_process, resolve_device
@@ -89,8 +90,10 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
     the kinds that batch all drivers in one job (``driver=all``, or blocks of ``drivers_per_job``
     drivers; DDPG, NNa and RNN also batch the seeds, ``seeds=[...]``, unless ``seed_jobs``);
     seed-free kinds (Loess) run for the first seed only and serve every seed. Each sweep spans
-    several models. On one machine the sweeps run one after the other (each uses the machine's
-    cores); with a cluster launcher they are submitted together, so IDM's jobs run beside DDPG's.
+    several models. With a cluster launcher the sweeps are submitted together, so IDM's jobs run
+    beside DDPG's; with the local one they run side by side too, their jobs sharing the launcher's
+    ``n_jobs`` cores (:mod:`carfollow.pipeline.cores`: the first sweep's jobs first); with
+    ``basic`` they run one after the other.
     Returns sweep.collect()'s dict with every seed of ``cfg.seeds`` under ``per_seed``."""
     seeds = [int(s) for s in cfg.seeds]
     if not seeds or len(set(seeds)) != len(seeds):
@@ -122,6 +125,12 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
     env = sweep.sweep_env(cfg.threads)
     if cfg.launcher in CLUSTER_LAUNCHERS:
         sweep.run_in_groups(commands, env)
+    elif cfg.launcher == "local" and len(commands) > 1:
+        # side by side, every job taking one of the launcher's n_jobs cores, the first sweep's jobs
+        # first: a core that a long job of one sweep leaves idle goes to the next sweep's jobs
+        n = local_cores(cfg)
+        sweep.run_in_groups([cmd + cores.overrides(runs / ".cores", n, priority=i) for i, cmd in enumerate(commands)],
+                            env)
     else:
         for cmd in commands:
             sweep.run_in_groups([cmd], env)
@@ -134,6 +143,15 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
         entry["drivers"], entry["checkpoints"] = entry["per_seed"][seeds[0]]["drivers"], \
             entry["per_seed"][seeds[0]]["checkpoints"]
     return fitted
+
+
+def local_cores(cfg: DictConfig) -> int:
+    """The jobs the local (joblib) launcher runs at once: ``hydra.launcher.n_jobs`` of
+    ``launcher_args`` (the last one given), else conf/hydra/launcher/local.yaml's; joblib's -1 (or
+    -k) means all cores (all but k-1)."""
+    given = [a.partition("=")[2] for a in cfg.launcher_args if a.lstrip("+~").partition("=")[0] == "hydra.launcher.n_jobs"]
+    n = int(given[-1] if given else OmegaConf.load(Path(CONF_DIR) / "hydra" / "launcher" / "local.yaml").n_jobs)
+    return max(1, n if n > 0 else (os.cpu_count() or 1) + 1 + n)
 
 
 def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:

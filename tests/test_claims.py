@@ -123,7 +123,7 @@ def test_pooled_data_shows_the_interval_over_the_periods_the_tests_run_over():
     results = _results({"ddpg_vrt": base + 0.1, "idm": base, "td3_vrt": base + 0.05})
     comp = results["comparison"]
     comp["unit"], comp["paired_speed"] = "period", []
-    for m, c in comp["ci"].items():
+    for _m, c in comp["ci"].items():
         c["period_spacing_rmspe"] = {**c["intra_spacing_rmspe"], "low": 0.11, "high": 0.99}
         for key in ("intra_spacing_rmspe", "intra_speed_rmspe"):  # one driver: no interval over drivers
             c[key] = {"mean": c[key]["mean"], "low": float("nan"), "high": float("nan")}
