@@ -9,7 +9,10 @@ whatever the number of sweeps. A slot is an exclusive ``flock`` on a file in ``f
 kernel releases it when its process ends, killed or not, so no slot is ever lost. Waiting jobs
 queue: the job of the lowest ``priority`` (the sweep's place in the pipeline: the batched kinds'
 long jobs first, as list scheduling wants), then the one that came first, takes the next free
-slot. The callback is not part of a job's code (it is not imported by ``carfollow.train``), so it
+slot. A job keeps its slot to its end (nothing is preempted), so when the sweeps start
+together, a later sweep's job that asks before the first sweep's jobs have started takes a free
+slot (seen at a resumed NGSIM run: IDM's two GA jobs first, the DDPG jobs after them); the order
+is only kept among jobs that wait. The callback is not part of a job's code (it is not imported by ``carfollow.train``), so it
 changes no job's fingerprint; the time spent waiting is not in the job's fit time.
 """
 
