@@ -108,7 +108,7 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
         own = tuple(seeds) if kind.uses_seed else (seeds[0],)
         together = kind.fit_many is not None and not cfg.seed_jobs and len(own) > 1
         sweeps.setdefault((kind.kind in cfg.job_per_driver, own, together), []).append(m)
-    jobs, commands = [], []
+    jobs, commands, starts = [], [], []
     for (per_driver, own, together), models in sweeps.items():
         drivers = ds.drivers if per_driver else ["all"]
         split = 0 if per_driver or n_blocks < 2 else per_job
@@ -122,6 +122,7 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
         if todo:
             # redo_changed: a job of other inputs (data, settings, code) is redone, a matching one reused
             commands.append(sweep.sweep_command(todo, cfg, runs, extra=["redo_changed=true"]))
+            starts.append(len(todo))
     env = sweep.sweep_env(cfg.threads)
     if cfg.launcher in CLUSTER_LAUNCHERS:
         sweep.run_in_groups(commands, env)
@@ -129,6 +130,7 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
         # side by side, every job taking one of the launcher's n_jobs cores, the first sweep's jobs
         # first: a core that a long job of one sweep leaves idle goes to the next sweep's jobs
         n = local_cores(cfg)
+        cores.expect(runs / ".cores", [min(n, k) for k in starts])
         sweep.run_in_groups([cmd + cores.overrides(runs / ".cores", n, priority=i) for i, cmd in enumerate(commands)],
                             env)
     else:

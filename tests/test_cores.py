@@ -14,8 +14,8 @@ from carfollow.pipeline import cores, sweep
 from carfollow.pipeline.cores import CoreSlots
 
 
-def _job(folder: str, n: int, priority: int, log: str, name: str, hold: float) -> None:
-    slots = CoreSlots(folder, n, priority=priority, poll=0.02)
+def _job(folder: str, n: int, priority: int, log: str, name: str, hold: float, startup_wait: float = 120.0) -> None:
+    slots = CoreSlots(folder, n, priority=priority, poll=0.02, startup_wait=startup_wait)
     slots.acquire()
     with open(log, "a") as f:
         f.write(f"{time.monotonic():.6f} start {name}\n")
@@ -85,6 +85,36 @@ def test_the_first_sweeps_jobs_go_first(tmp_path):
     assert order == ["first-sweep-a", "first-sweep-b", "later-sweep"]
 
 
+def test_a_later_sweep_waits_for_the_first_sweeps_jobs_to_ask(tmp_path):
+    """At the start no job holds a slot: a later sweep's job that asks first still leaves the slot
+    to the earlier sweep's job, once that has asked (and, cores free, then takes the other)."""
+    ctx = mp.get_context("spawn")
+    folder, log = tmp_path / "slots", tmp_path / "log"
+    cores.expect(folder, [1, 2])
+    late = ctx.Process(target=_job, args=(str(folder), 2, 1, str(log), "later-sweep", 0.3))
+    late.start()
+    _wait_for_tickets(folder, 1)
+    time.sleep(1.0)
+    assert not log.exists(), "a later sweep's job took a slot before the first sweep's job asked"
+    first = ctx.Process(target=_job, args=(str(folder), 2, 0, str(log), "first-sweep", 0.3))
+    first.start()
+    for p in (late, first):
+        p.join(60)
+        assert p.exitcode == 0
+    events = _events(log)
+    assert [name for _, what, name in events if what == "start"] == ["first-sweep", "later-sweep"]
+    assert _most_at_once(events) == 2
+
+
+def test_a_sweep_that_never_asks_holds_nobody_up_for_long(tmp_path):
+    folder, log = tmp_path / "slots", tmp_path / "log"
+    cores.expect(folder, [1])
+    _job(str(folder), 1, 1, str(log), "later-sweep", 0.0, startup_wait=0.3)
+    assert [name for _, what, name in _events(log) if what == "start"] == ["later-sweep"]
+    cores.expect(folder, [3])  # a new invocation clears the last one's marks
+    assert not list(folder.glob("arrived-*")) and (folder / "expect-000").read_text() == "3"
+
+
 def test_a_killed_waiters_ticket_does_not_block_the_queue(tmp_path):
     folder = tmp_path / "slots"
     folder.mkdir()
@@ -130,6 +160,9 @@ def test_local_sweeps_run_side_by_side_on_shared_cores(tmp_path, monkeypatch):
             continue
         for i, cmd in enumerate(cmds):
             assert cmd[-4:] == cores.overrides(tmp_path / "runs" / ".cores", n, priority=i)
+        # jobs each sweep starts at once: DDPG's one batched job, IDM's 2 drivers x 2 seeds, Loess's 2
+        assert [(tmp_path / "runs" / ".cores" / f"expect-{i:03d}").read_text() for i in range(3)] == \
+            ["1", str(min(n, 4)), str(min(n, 2))]
         assert "model=ddpg_v" in cmds[0]  # the batched kinds' sweep first
 
 

@@ -9,10 +9,13 @@ whatever the number of sweeps. A slot is an exclusive ``flock`` on a file in ``f
 kernel releases it when its process ends, killed or not, so no slot is ever lost. Waiting jobs
 queue: the job of the lowest ``priority`` (the sweep's place in the pipeline: the batched kinds'
 long jobs first, as list scheduling wants), then the one that came first, takes the next free
-slot. A job keeps its slot to its end (nothing is preempted), so when the sweeps start
-together, a later sweep's job that asks before the first sweep's jobs have started takes a free
-slot (seen at a resumed NGSIM run: IDM's two GA jobs first, the DDPG jobs after them); the order
-is only kept among jobs that wait. The callback is not part of a job's code (it is not imported by ``carfollow.train``), so it
+slot. A job keeps its slot to its end (nothing is preempted), so at the start, when every
+sweep's first jobs ask at once, a later sweep's job must not take a slot before the earlier
+sweeps' jobs have asked (seen without this rule: IDM's two GA jobs took both slots and the DDPG
+jobs waited behind them): the pipeline writes ``expect-<priority>`` (how many jobs of that sweep
+start at once), every job leaves an ``arrived-<priority>-...`` mark when it asks, and a job waits
+until every earlier sweep's marks reach their count, or ``startup_wait`` seconds after the
+expectation was written (a sweep that failed to start). The callback is not part of a job's code (it is not imported by ``carfollow.train``), so it
 changes no job's fingerprint; the time spent waiting is not in the job's fit time.
 """
 
@@ -38,6 +41,16 @@ def overrides(folder: Path, cores: int, priority: int) -> list[str]:
             f"{key}.priority={int(priority)}"]
 
 
+def expect(folder: Path, counts: list[int]) -> None:
+    """Before the sweeps start: sweep ``i`` (priority ``i``) starts ``counts[i]`` jobs at once.
+    Clears the marks of an earlier invocation."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in [*folder.glob("arrived-*"), *folder.glob("expect-*")]:
+        old.unlink(missing_ok=True)
+    for i, n in enumerate(counts):
+        (folder / f"expect-{i:03d}").write_text(str(int(n)))
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -52,11 +65,24 @@ class CoreSlots(Callback):
     """Take one of ``cores`` slots (files ``core-<i>`` in ``folder``) before each job, give it back
     after. ``poll`` is the wait, in seconds, between two looks at the queue."""
 
-    def __init__(self, folder: str, cores: int, priority: int = 0, poll: float = 0.5) -> None:
+    def __init__(self, folder: str, cores: int, priority: int = 0, poll: float = 0.5,
+                 startup_wait: float = 120.0) -> None:
         if int(cores) < 1:
             raise ValueError(f"cores={cores}: give at least one core")
         self.folder, self.cores, self.priority, self.poll = Path(folder), int(cores), int(priority), float(poll)
+        self.startup_wait = float(startup_wait)
         self._fd: int | None = None
+
+    def _earlier_sweeps_arrived(self) -> bool:
+        for q in range(self.priority):
+            path = self.folder / f"expect-{q:03d}"
+            try:
+                n, written = int(path.read_text()), path.stat().st_mtime
+            except (FileNotFoundError, ValueError):
+                continue
+            if len(list(self.folder.glob(f"arrived-{q:03d}-*"))) < n and time.time() - written < self.startup_wait:
+                return False
+        return True
 
     def _first_in_queue(self, ticket: Path) -> bool:
         waiting = []
@@ -85,10 +111,11 @@ class CoreSlots(Callback):
         # names sort as (priority, arrival): the queue's order
         ticket = self.folder / f"queue-{self.priority:03d}-{time.time_ns():020d}-{os.getpid()}"
         ticket.touch()
+        (self.folder / f"arrived-{self.priority:03d}-{os.getpid()}-{time.time_ns()}").touch()
         start, told = time.monotonic(), False
         try:
             while True:
-                if self._first_in_queue(ticket):
+                if self._earlier_sweeps_arrived() and self._first_in_queue(ticket):
                     self._fd = self._take_free_slot()
                     if self._fd is not None:
                         break
