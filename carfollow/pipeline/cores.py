@@ -15,8 +15,9 @@ sweeps' jobs have asked (seen without this rule: IDM's two GA jobs took both slo
 jobs waited behind them): the pipeline writes ``expect-<priority>`` (how many jobs of that sweep
 start at once), every job leaves an ``arrived-<priority>-...`` mark when it asks, and a job waits
 until every earlier sweep's marks reach their count, or ``startup_wait`` seconds after the
-expectation was written (a sweep that failed to start). The callback is not part of a job's code (it is not imported by ``carfollow.train``), so it
-changes no job's fingerprint; the time spent waiting is not in the job's fit time.
+expectation was written (a sweep that failed to start). The callback is not part of a job's
+code (``carfollow.train`` does not import it), so it changes no job's fingerprint; the time spent
+waiting is not in the job's fit time.
 """
 
 from __future__ import annotations
