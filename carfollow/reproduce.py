@@ -108,7 +108,7 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
         own = tuple(seeds) if kind.uses_seed else (seeds[0],)
         together = kind.fit_many is not None and not cfg.seed_jobs and len(own) > 1
         sweeps.setdefault((kind.kind in cfg.job_per_driver, own, together), []).append(m)
-    jobs, commands, starts = [], [], []
+    jobs, commands, starts = [], [], []  # starts: jobs a sweep has to run, beside its command
     for (per_driver, own, together), models in sweeps.items():
         drivers = ds.drivers if per_driver else ["all"]
         split = 0 if per_driver or n_blocks < 2 else per_job
@@ -148,11 +148,11 @@ def calibrate_stage(cfg: DictConfig, ds: Dataset, runs: Path) -> dict:
 
 
 def local_cores(cfg: DictConfig) -> int:
-    """The jobs the local (joblib) launcher runs at once: ``hydra.launcher.n_jobs`` of
-    ``launcher_args`` (the last one given), else conf/hydra/launcher/local.yaml's; joblib's -1 (or
-    -k) means all cores (all but k-1)."""
-    given = [a.partition("=")[2] for a in cfg.launcher_args if a.lstrip("+~").partition("=")[0] == "hydra.launcher.n_jobs"]
-    n = int(given[-1] if given else OmegaConf.load(Path(CONF_DIR) / "hydra" / "launcher" / "local.yaml").n_jobs)
+    """The jobs the local (joblib) launcher runs at once: its ``n_jobs`` as Hydra composes it for
+    the sweeps (conf/hydra/launcher/local.yaml with the ``hydra.launcher`` keys of
+    ``launcher_args``); joblib's -1 (or -k) means all cores (all but k-1)."""
+    launcher = [a for a in cfg.launcher_args if a.lstrip("+~").startswith("hydra.launcher.")]
+    n = int(_compose("train", ["hydra/launcher=local", *launcher], hydra_config=True).hydra.launcher.n_jobs)
     return max(1, n if n > 0 else (os.cpu_count() or 1) + 1 + n)
 
 
@@ -172,16 +172,16 @@ def _job_current(cfg: DictConfig, job: sweep.Job, runs: Path) -> bool:
     return not changed
 
 
-def _compose(config_name: str, overrides: list[str]) -> DictConfig:
+def _compose(config_name: str, overrides: list[str], hydra_config: bool = False) -> DictConfig:
     """The config ``config_name`` (``train``, ``reproduce``) composed from ``overrides``, inside or
-    outside a Hydra app."""
+    outside a Hydra app; with ``hydra_config``, the ``hydra`` node too (the launcher's settings)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     if GlobalHydra.instance().is_initialized():
-        return compose(config_name=config_name, overrides=overrides)
+        return compose(config_name=config_name, overrides=overrides, return_hydra_config=hydra_config)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config_name=config_name, overrides=overrides)
+        return compose(config_name=config_name, overrides=overrides, return_hydra_config=hydra_config)
 
 
 def _compose_train(overrides: list[str]) -> DictConfig:
