@@ -216,7 +216,14 @@ def fig6_training(payload: dict, driver: str, model: str, path: Path) -> Path | 
     chosen = (payload.get("selection") or {}).get("episode")
     if chosen:
         axes[1].axvline(chosen, color="grey", ls="--", lw=1, label=f"kept ({payload['selection']['rule']} rule)")
-    axes[1].set_ylabel("spacing RMSPE")
+    shown = np.array([v for h in history for split in ("calibration", "validation")
+                      if (v := h.get(split, {}).get("spacing_rmspe")) is not None], dtype=float)
+    shown = shown[np.isfinite(shown) & (shown > 0)]
+    # one early episode that drove into its leader (RMSPE ~100) would flatten every other point to 0
+    log = shown.size and shown.max() > 20 * shown.min()
+    if log:
+        axes[1].set_yscale("log")
+    axes[1].set_ylabel("spacing RMSPE" + (" (log scale)" if log else ""))
     axes[1].set_title("errors")
     axes[1].legend(fontsize=8)
     for ax in axes:
