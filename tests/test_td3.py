@@ -81,7 +81,7 @@ class Reference:
         x = rows[:, cols.critic_input]
         q1 = self.net(1, self.online[1], x)
         loss1 = (w * (q1 - y) ** 2).mean()
-        self.critic1_losses.append(float(loss1))  # what the learner logs: importance-weighted, as minimised
+        self.critic1_losses.append(float(loss1.detach()))  # what the learner logs: importance-weighted, as minimised
         loss = loss1 + (w * (self.net(2, self.online[2], x) - y) ** 2).mean()
         self.critic_opt.zero_grad()
         loss.backward()
