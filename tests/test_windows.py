@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from carfollow.data.dataset import Dataset
 from carfollow.models import load_policy
-from carfollow.train import CONF_DIR, run
+from carfollow.train import run
 
-from .helpers import make_periods
+from .helpers import TINY_DDPG, compose_custom, make_periods
 
-TINY = {"ddpg_v_h30": ["model.episodes=2", "model.replay_start=30", "model.batch_size=8",
-                       "model.buffer_size=100", "model.hidden=4"],
+TINY = {"ddpg_v_h30": ["model.episodes=2", *TINY_DDPG],
         "nna_rt_h30": ["model.epochs=3", "model.hidden=4"]}
 ONE_SECOND = {"ddpg_v_h30": "ddpg_vrt", "nna_rt_h30": "nna_rt"}
 
@@ -23,10 +21,8 @@ ONE_SECOND = {"ddpg_v_h30": "ddpg_vrt", "nna_rt_h30": "nna_rt"}
 @pytest.mark.parametrize("name", ["ddpg_v_h30", "nna_rt_h30"])
 def test_window_variant_differs_only_in_its_window_and_trains_on_a_custom_file(name, tmp_path):
     path = Dataset(make_periods("a", 4, 2, 60, 1)).save(tmp_path / "mine.csv")
-    common = ["data=custom", f"data.path={path}", f"paths.root={tmp_path}/runs", "progress=false"]
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=[f"model={name}", *common, *TINY[name]])
-        base = compose(config_name="train", overrides=[f"model={ONE_SECOND[name]}", *common, *TINY[name]])
+    cfg = compose_custom(path, tmp_path / "runs", f"model={name}", *TINY[name])
+    base = compose_custom(path, tmp_path / "runs", f"model={ONE_SECOND[name]}", *TINY[name])
     mine, theirs = dict(cfg.model), dict(base.model)
     assert {k for k in mine if mine[k] != theirs[k]} == {"name", "history"}
     assert cfg.model.history == 30 and base.model.history == 10

@@ -207,17 +207,18 @@ def fig6_training(payload: dict, driver: str, model: str, path: Path) -> Path | 
     axes[0].plot(ep, [h["reward_mean"] for h in history], color="#4c72b0")
     axes[0].set_ylabel("mean reward per step")
     axes[0].set_title(f"{label(model)}, driver {driver}: reward")
+    shown = []
     for split, color in (("calibration", "#4c72b0"), ("validation", "#dd8452")):
-        vals = [h.get(split, {}).get("spacing_rmspe", np.nan) for h in history]
+        vals = np.array([h.get(split, {}).get("spacing_rmspe", np.nan) for h in history], dtype=float)
         axes[1].plot(ep, vals, label=f"{split} spacing RMSPE", color=color)
+        shown.append(vals)
     zero = (payload.get("reference") or {}).get("zero", {}).get("validation")
     if zero:
         axes[1].axhline(zero["spacing_rmspe"], color="grey", ls=":", lw=1, label="zero acceleration (validation)")
     chosen = (payload.get("selection") or {}).get("episode")
     if chosen:
         axes[1].axvline(chosen, color="grey", ls="--", lw=1, label=f"kept ({payload['selection']['rule']} rule)")
-    shown = np.array([v for h in history for split in ("calibration", "validation")
-                      if (v := h.get(split, {}).get("spacing_rmspe")) is not None], dtype=float)
+    shown = np.concatenate(shown)
     shown = shown[np.isfinite(shown) & (shown > 0)]
     # one early episode that drove into its leader (RMSPE ~100) would flatten every other point to 0
     log = shown.size and shown.max() > 20 * shown.min()
